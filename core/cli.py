@@ -12,22 +12,26 @@ import torch
 # subcommand -> (module that defines ``add_arguments(parser)`` and ``run(args)``, help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("core.bench", "benchmarks: raster, mad"),
+    "train": ("core.commands.train", "train a product model from posed defect-free views"),
+    "render": ("core.commands.render", "render the frames of a transforms file with a model"),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(prog="splatpose", description=__doc__)
     parser.add_argument("--threads", type=int, default=None,
                         help="torch intra-op threads (default: torch's choice)")
     sub = parser.add_subparsers(dest="command", required=True)
+    chosen = next((a for a in argv if a in COMMANDS), None)
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
-        p.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(p)
+        if name == chosen:  # import only the command that runs
+            importlib.import_module(module).add_arguments(p)
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    return int(importlib.import_module(args._module).run(args) or 0)
+    return int(importlib.import_module(COMMANDS[args.command][0]).run(args) or 0)
 
 
 if __name__ == "__main__":
