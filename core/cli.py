@@ -14,6 +14,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("core.bench", "benchmarks: raster, mad"),
     "train": ("core.commands.train", "train a product model from posed defect-free views"),
     "render": ("core.commands.render", "render the frames of a transforms file with a model"),
+    "eval-pose": ("core.commands.eval_pose", "pose accuracy on test views with known poses"),
+    "eval": ("core.commands.eval", "MAD-style detection metrics of a model on a test class"),
+    "detect": ("core.commands.detect", "detect anomalies in one image"),
+    "synth": ("core.synth", "write procedural MAD-like brick creatures with 3D defects"),
+    "dataset": ("core.datasets", "check a MAD-Sim or NeRF-synthetic folder and summarise it"),
 }
 
 

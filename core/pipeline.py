@@ -11,13 +11,17 @@ import torch
 
 from .datasets import View
 from .model import ProductModel, software_versions
-from .train import TrainConfig, TrainProgress, train_cloud
+from .calibrate import calibrate
+from .detect import Detector
+from .train import TrainConfig, TrainingCancelled, TrainProgress, train_cloud
 
 
 def build_model(views: list[View], config: TrainConfig | None = None, *,
                 progress: Callable[[TrainProgress], None] | None = None,
                 should_stop: Callable[[], bool] | None = None,
-                device: str | torch.device = "cpu") -> ProductModel:
+                device: str | torch.device = "cpu", calibrate_model: bool = True) -> ProductModel:
+    """Train the cloud, index the training views for coarse search, and calibrate the
+    thresholds on the held-out views (``calibrate_model=False`` skips the last two)."""
     config = config or TrainConfig.cpu()
     start = time.perf_counter()
     result = train_cloud(views, config, progress=progress, should_stop=should_stop, device=device)
@@ -39,5 +43,12 @@ def build_model(views: list[View], config: TrainConfig | None = None, *,
         },
     }
     model = ProductModel(cloud, result.train_views, result.holdout_views, meta)
+    if calibrate_model:
+        detector = Detector(model, device=device)  # computes the retrieval descriptors
+        if should_stop is not None and should_stop():
+            raise TrainingCancelled("cancelled before calibration")
+        held = result.holdout_views or result.train_views
+        cal = calibrate(detector, held)
+        cal["calibrated_on"] = "holdout" if result.holdout_views else "train (no views held out)"
     meta["build_seconds"] = round(time.perf_counter() - start, 2)
     return model

@@ -287,11 +287,11 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
         if evaluated:
             holdout_psnr = evaluate(GaussianCloud(**params).detach(), holdout, background)[0]
             history.append({"iteration": step, "holdout_psnr": holdout_psnr,
-                            "gaussians": params["means"].shape[0], "loss": float(loss)})
+                            "gaussians": params["means"].shape[0], "loss": float(loss.detach())})
         if progress is not None and (step % report_every == 0 or evaluated
                                      or step == config.iterations):
             elapsed = time.perf_counter() - start
-            progress(TrainProgress(step, config.iterations, float(loss), holdout_psnr,
+            progress(TrainProgress(step, config.iterations, float(loss.detach()), holdout_psnr,
                                    params["means"].shape[0], elapsed,
                                    elapsed / step * (config.iterations - step)))
 

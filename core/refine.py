@@ -1,0 +1,232 @@
+"""Fine pose refinement: align a render of the cloud with a query image.
+
+The camera stays at its starting pose ``w2c``; a rigid transform ``T`` is applied to the
+whole cloud, which is the same as rendering with the view matrix ``w2c @ T`` (the
+rasterizer's ``viewmat``). The refined camera is therefore ``world_to_cam = w2c @ T``.
+
+Methods:
+
+* ``paper``: the paper's and reference code's refinement. ``T = exp([S] theta)`` with the
+  screw axis ``S = (omega, v)`` and ``theta`` near zero, Adam on 0.8 L1 + 0.2 (1 - SSIM)
+  for k = 175 steps at full resolution, learning rate 0.01 decaying by 0.8 every 100 steps.
+* ``lm``: Levenberg-Marquardt on the 6 twist parameters of a left perturbation
+  ``T <- exp(delta) T`` (world frame, the object sits at the origin), coarse to fine in
+  resolution, stopping when the step or the cost change is small. The residual is the
+  per-pixel colour difference of Gaussian-blurred images; the 6-column Jacobian comes from
+  one-sided finite differences of renders without gradients (the rasterizer's fast path),
+  which costs 6 renders per iteration. Several hypotheses are refined briefly at the
+  coarsest level and the best one is continued.
+
+Every render is counted (``PoseResult.renders``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from kornia.filters import gaussian_blur2d
+from torch import Tensor
+
+from .camera import Camera
+from .gaussians import GaussianCloud
+from .loss import photometric_loss
+from .raster import render
+from .se3 import rotation_to_quaternion, screw_to_matrix, se3_exp, invert_rigid
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    method: str = "lm"  # "lm" | "paper"
+    # paper (Adam)
+    steps: int = 175
+    lr: float = 0.01
+    lr_decay: float = 0.8
+    lr_decay_every: int = 100
+    # lm
+    levels: tuple[int, ...] = (32, 64, 128)  # longer image side per level, coarse to fine
+    iterations: tuple[int, ...] = (12, 8, 5)  # most LM iterations per level
+    screen_iterations: int = 4  # per hypothesis at the coarsest level before choosing
+    fd_step: float = 1e-3  # finite-difference step (radians / scene units)
+    damping: float = 1e-3
+    tolerance: float = 1e-5  # stop a level when the step is below this
+    blur_sigma: tuple[float, ...] = (1.0, 0.8, 0.5)  # pixels, per level
+
+    def __post_init__(self) -> None:
+        if self.method not in ("lm", "paper"):
+            raise ValueError(f"unknown refinement method {self.method!r}: 'lm' or 'paper'")
+        if len(self.levels) != len(self.iterations) or len(self.levels) != len(self.blur_sigma):
+            raise ValueError("levels, iterations and blur_sigma need one entry per level")
+
+
+@dataclass
+class PoseResult:
+    """The refined pose of the query camera."""
+
+    world_to_cam: Tensor  # [4, 4] OpenCV axes
+    loss: float  # final 0.8 L1 + 0.2 (1 - SSIM) at the query's working resolution
+    renders: int
+    converged: bool
+    hypothesis: int = 0  # index of the starting pose that won
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def cam_to_world(self) -> Tensor:
+        return invert_rigid(self.world_to_cam.double()).float()
+
+    @property
+    def quaternion_wxyz(self) -> Tensor:
+        """Rotation of camera-to-world (OpenCV axes) as a unit quaternion, w >= 0."""
+        q = rotation_to_quaternion(self.cam_to_world[:3, :3].double()).float()
+        return -q if q[0] < 0 else q
+
+    @property
+    def translation(self) -> Tensor:
+        """Camera centre in world coordinates (camera-to-world translation)."""
+        return self.cam_to_world[:3, 3]
+
+
+def resize_image(image: Tensor, width: int, height: int) -> Tensor:
+    """``[3, H, W] -> [3, height, width]`` with antialiasing when shrinking."""
+    if image.shape[-1] == width and image.shape[-2] == height:
+        return image
+    return F.interpolate(image[None], size=(height, width), mode="bilinear",
+                         antialias=True, align_corners=False)[0]
+
+
+def _level_camera(camera: Camera, side: int) -> Camera:
+    s = side / max(camera.width, camera.height)
+    return camera.scaled(max(1, round(camera.width * s)), max(1, round(camera.height * s)))
+
+
+def refine(cloud: GaussianCloud, starts: list[Camera], query: Tensor,
+           config: RefineConfig | None = None, background: Tensor | None = None) -> PoseResult:
+    """Refine the pose of ``query [3, H, W]`` from the starting cameras ``starts`` (their
+    intrinsics must describe the query at its own resolution)."""
+    config = config or RefineConfig()
+    if not starts:
+        raise ValueError("refine needs at least one starting camera")
+    background = background if background is not None else torch.ones(3, device=cloud.device)
+    query = query.to(cloud.device)
+    if config.method == "paper":
+        return _refine_adam(cloud, starts[0], query, config, background)
+    return _refine_lm(cloud, starts, query, config, background)
+
+
+# --- the paper's Adam refinement -----------------------------------------------------------
+def _refine_adam(cloud, start: Camera, query, config: RefineConfig, background) -> PoseResult:
+    cam = start.to(cloud.device)
+    w2c = cam.world_to_cam
+    g = torch.Generator().manual_seed(0)
+    omega = (torch.randn(3, generator=g) * 1e-6).to(cloud.device).requires_grad_()
+    v = (torch.randn(3, generator=g) * 1e-6).to(cloud.device).requires_grad_()
+    theta = (torch.randn((), generator=g) * 1e-6).to(cloud.device).requires_grad_()
+    opt = torch.optim.Adam([omega, v, theta], lr=config.lr, betas=(0.9, 0.999))
+    sched = torch.optim.lr_scheduler.StepLR(opt, config.lr_decay_every, config.lr_decay)
+    for _ in range(config.steps):
+        T = screw_to_matrix(omega, v, theta)
+        out = render(cloud, cam, background, viewmat=w2c @ T)
+        loss = photometric_loss(out.image, query)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        final = w2c @ screw_to_matrix(omega, v, theta)
+        loss = photometric_loss(render(cloud, cam, background, viewmat=final).image, query)
+    return PoseResult(final.detach(), float(loss), config.steps + 1, converged=True)
+
+
+# --- Levenberg-Marquardt ---------------------------------------------------------------------
+class _Level:
+    """One resolution level: the camera at that size and the blurred query."""
+
+    def __init__(self, cloud, camera: Camera, query: Tensor, side: int, sigma: float, background):
+        self.cloud, self.background, self.sigma = cloud, background, sigma
+        self.camera = _level_camera(camera, side)
+        q = resize_image(query, self.camera.width, self.camera.height)
+        self.target = self._blur(q).reshape(-1)
+        self.renders = 0
+
+    def _blur(self, img: Tensor) -> Tensor:
+        if self.sigma <= 0:
+            return img
+        k = 2 * int(3 * self.sigma) + 1
+        return gaussian_blur2d(img[None], (k, k), (self.sigma, self.sigma))[0]
+
+    def residual(self, viewmat: Tensor) -> Tensor:
+        self.renders += 1
+        img = render(self.cloud, self.camera, self.background, viewmat=viewmat).image
+        return self._blur(img).reshape(-1) - self.target
+
+
+@torch.no_grad()
+def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, max_iter: int,
+                   state: dict) -> tuple[Tensor, float, bool]:
+    """Up to ``max_iter`` LM steps from ``T``; returns (T, cost, converged)."""
+    lam = state.get("lambda", config.damping)
+    r = level.residual(w2c @ T)
+    cost = float(r.pow(2).mean())
+    eye6 = torch.eye(6, dtype=torch.float64, device=r.device)
+    h = config.fd_step
+    converged = False
+    for _ in range(max_iter):
+        cols = [(level.residual(w2c @ se3_exp(h * eye6[k].to(T.dtype)) @ T) - r) / h for k in range(6)]
+        J = torch.stack(cols, 1).double()  # [P, 6]
+        JtJ = J.T @ J
+        Jtr = J.T @ r.double()
+        improved = False
+        for _ in range(6):  # raise the damping until a step lowers the cost
+            A = JtJ + lam * torch.diag(JtJ.diagonal().clamp_min(1e-12))
+            delta = -torch.linalg.solve(A, Jtr)
+            T_new = se3_exp(delta.to(T.dtype)) @ T
+            r_new = level.residual(w2c @ T_new)
+            cost_new = float(r_new.pow(2).mean())
+            if cost_new < cost:
+                improved = True
+                lam = max(lam / 3, 1e-7)
+                rel = (cost - cost_new) / max(cost, 1e-12)
+                T, r, cost = T_new, r_new, cost_new
+                break
+            lam *= 4
+        if not improved or float(delta.norm()) < config.tolerance or rel < 1e-4:
+            converged = True
+            break
+    state["lambda"] = lam
+    return T, cost, converged
+
+
+def _refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, background) -> PoseResult:
+    starts = [c.to(cloud.device) for c in starts]
+    renders = 0
+    # screen every hypothesis briefly at the coarsest level
+    side0 = config.levels[0]
+    candidates = []
+    for i, cam in enumerate(starts):
+        level = _Level(cloud, cam, query, side0, config.blur_sigma[0], background)
+        eye = torch.eye(4, device=cloud.device, dtype=cam.world_to_cam.dtype)
+        state: dict = {}
+        n = config.screen_iterations if len(starts) > 1 else config.iterations[0]
+        T, cost, conv = _lm_iterations(level, cam.world_to_cam, eye, config, n, state)
+        renders += level.renders
+        candidates.append((cost, i, T, state, conv))
+    cost, best, T, state, converged = min(candidates, key=lambda c: c[0])
+    cam = starts[best]
+    w2c = cam.world_to_cam
+    for li, (side, iters, sigma) in enumerate(zip(config.levels, config.iterations,
+                                                  config.blur_sigma)):
+        if li == 0 and len(starts) == 1:
+            continue  # already done at full length above
+        left = iters - config.screen_iterations if li == 0 else iters
+        if left <= 0:
+            continue
+        level = _Level(cloud, cam, query, side, sigma, background)
+        T, cost, converged = _lm_iterations(level, w2c, T, config, left, state)
+        renders += level.renders
+    final = w2c @ T
+    with torch.no_grad():
+        img = render(cloud, cam, background, viewmat=final).image
+        loss = photometric_loss(img, query)
+    return PoseResult(final, float(loss), renders + 1, converged, hypothesis=best,
+                      extra={"screen_costs": [c[0] for c in candidates]})
