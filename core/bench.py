@@ -53,9 +53,11 @@ def run(args: argparse.Namespace) -> int:
 
 # --- raster ------------------------------------------------------------------------------
 def raster_scene(n: int, seed: int = 0):
-    """A compact object near the origin: 70% of the Gaussians on a bumpy unit sphere, 30%
-    inside; standard deviations around 0.015 (about 2 px at 400 px from distance 4),
-    somewhat anisotropic, opacities spread over (0, 1) with many nearly opaque."""
+    """A compact object near the origin, as a trained model of it with ``n`` Gaussians would
+    look: 70% of the Gaussians on a bumpy unit sphere, 30% inside; standard deviations
+    around ``0.012 sqrt(10k / n)`` (the same coverage, a few layers deep, whatever ``n``:
+    about 1 px at 400 px from distance 4 for 30k, 1.6 px for 10k), somewhat anisotropic,
+    opacities spread over (0, 1) with many nearly opaque."""
     from .gaussians import GaussianCloud
 
     g = torch.Generator().manual_seed(seed)
@@ -64,7 +66,7 @@ def raster_scene(n: int, seed: int = 0):
     surf = d / d.norm(dim=1, keepdim=True) * (1 + 0.05 * torch.randn(n_surf, 1, generator=g))
     inner = (torch.rand(n - n_surf, 3, generator=g) - 0.5) * 1.2
     means = torch.cat([surf, inner])
-    log_scales = math.log(0.015) + 0.3 * torch.randn(n, 3, generator=g)
+    log_scales = math.log(0.012 * math.sqrt(1e4 / n)) + 0.3 * torch.randn(n, 3, generator=g)
     quats = torch.randn(n, 4, generator=g)
     logits = 0.5 + 1.5 * torch.randn(n, generator=g)
     colors = torch.randn(n, 3, generator=g)

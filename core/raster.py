@@ -13,8 +13,9 @@ Modelled on gsplat's ``rasterization()``; the semantics are those of 3DGS (Kerbl
   covariance is degenerate, or when its ``radius = ceil(3 sqrt(lambda_max))`` box lies off
   the image.
 * **Compositing.** ``alpha = min(0.99, sigmoid(opacity_logit) exp(-0.5 d^T Sigma2d^-1 d))``
-  with ``d`` from the projected centre to the pixel centre; a Gaussian touches the pixels of
-  its radius box where ``alpha >= 1/255``. Front to back by camera-space depth ``z``:
+  with ``d`` from the projected centre to the pixel centre; a Gaussian is composited into
+  every pixel where ``alpha >= 1/255`` (the radius only culls, and is reported for
+  densification). Front to back by camera-space depth ``z``:
   ``T_i = prod_{j<i} (1 - alpha_j)``, and a pixel stops (that Gaussian and all behind it
   skipped) once ``T_i (1 - alpha_i)`` would drop below ``1e-4``.
   ``image = sum c_i alpha_i T_i + T_final * background``, ``alpha = 1 - T_final``,
@@ -55,8 +56,6 @@ T_MIN = 1e-4  # a pixel stops once its transmittance would fall below this
 FOV_CLAMP = 1.3  # x/z, y/z clamped to this times the half field of view in the Jacobian
 
 _LOG_T_MIN = math.log(T_MIN)
-# Candidate (Gaussian, pixel) pairs processed at once; larger renders go in bands of rows.
-_MAX_CANDIDATES = 1 << 23
 
 
 @dataclass
@@ -171,136 +170,235 @@ def _project(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> _Projecte
                       torch.stack([a, c], -1).detach(), z, radii)
 
 
-# --- pairs -------------------------------------------------------------------------------
-def _boxes(proj: _Projected, opac: Tensor, order: Tensor, width: int, height: int):
-    """Pixel boxes ``[x0, x1] x [y0, y1]`` (inclusive) of the Gaussians ``order`` that may
-    reach ``alpha >= ALPHA_MIN``: the radius box cut to the alpha ellipse's extent."""
+# --- tiles -------------------------------------------------------------------------------
+# The image is cut into TILE x TILE tiles. Each (tile, Gaussian) instance whose Gaussian's
+# alpha >= 1/255 ellipse may reach the tile is listed; instances are sorted by tile, then
+# depth. A tile's list is padded to whole chunks of CHUNK slots, and the compositing works
+# on dense [chunks, TILE * TILE, CHUNK] blocks: a cumulative sum along the slots within a
+# chunk, a carry of transmittance from chunk to chunk of the same tile, batched matrix
+# products for the sums. Only the instance list is sorted (not the pixels), no Python loop.
+TILE = 4
+CHUNK = 16
+_MAX_SLOT_PIXELS = 1 << 24  # slot x pixel elements per compositing call (memory bound)
+
+
+def _extents(proj: _Projected, opac: Tensor, order: Tensor, width: int, height: int):
+    """Inclusive pixel boxes ``(x0, x1, y0, y1)`` [M] (int64) that hold every pixel centre
+    where the Gaussians ``order`` reach ``alpha >= ALPHA_MIN``: the extent of the ellipse
+    ``d^T Sigma^-1 d <= 2 ln(255 opacity)``, cut to the image."""
     m2d = proj.means2d.detach()[order]
-    r = proj.radii[order].to(m2d.dtype)
-    k = 2.0 * torch.log((opac[order] / ALPHA_MIN).clamp_min(1.0))  # d^T S^-1 d limit
+    k = 2.0 * torch.log((opac[order] / ALPHA_MIN).clamp_min(1.0))
     ext = (k[:, None] * proj.cov_diag[order]).sqrt() * 1.0001 + 1e-3  # [M, 2]
-    ext = torch.minimum(ext, r[:, None])
-    lo = torch.ceil(m2d - ext - 0.5)
-    hi = torch.floor(m2d + ext - 0.5)
-    lo = torch.maximum(lo, torch.zeros_like(lo)).long()
-    hi[:, 0] = hi[:, 0].clamp(max=width - 1)
-    hi[:, 1] = hi[:, 1].clamp(max=height - 1)
-    return lo[:, 0], hi[:, 0].long(), lo[:, 1], hi[:, 1].long()
+    lo = torch.ceil(m2d - ext - 0.5).clamp_min(0).long()
+    hi = torch.floor(m2d + ext - 0.5).long()
+    return (lo[:, 0], hi[:, 0].clamp_max(width - 1), lo[:, 1], hi[:, 1].clamp_max(height - 1))
 
 
-def _candidate_pairs(x0, x1, y0, y1, width):
-    """All (Gaussian, pixel) pairs of the boxes, Gaussian-major: ``(gid [P], pix [P])``."""
-    bw = (x1 - x0 + 1).clamp_min(0)
-    bh = (y1 - y0 + 1).clamp_min(0)
-    counts = bw * bh
+@dataclass
+class _Layout:
+    """Where each Gaussian goes in the dense compositing blocks (all int64, no grad)."""
+
+    slot_gid: Tensor  # [C * CHUNK] Gaussian (row of params) in each slot; M for padding
+    chunk_tile: Tensor  # [C] tile of each chunk
+    chunk_first: Tensor  # [C] first chunk of the same tile
+    chunk_last: Tensor  # [C] last chunk of the same tile
+    origin: Tensor  # [C, 2] pixel (x, y) of each chunk's tile's top-left corner
+    tiles_x: int
+    tiles_y: int
+
+
+def _layout(x0, x1, y0, y1, width: int, height: int) -> _Layout:
+    """The instance lists of the boxes ``[x0, x1] x [y0, y1]`` (Gaussians in depth order)."""
+    device = x0.device
+    m = x0.shape[0]
+    tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
+    tx0, tx1, ty0, ty1 = x0 // TILE, x1 // TILE, y0 // TILE, y1 // TILE
+    ntx = (tx1 - tx0 + 1).clamp_min(0)
+    nty = (ty1 - ty0 + 1).clamp_min(0)
+    ntx = torch.where((x1 >= x0) & (y1 >= y0), ntx, torch.zeros_like(ntx))
+    counts = ntx * nty
     total = int(counts.sum())
-    gid = torch.repeat_interleave(torch.arange(len(counts), device=counts.device), counts,
-                                  output_size=total)
-    start = torch.cumsum(counts, 0) - counts
-    local = torch.arange(total, device=counts.device) - start[gid]
-    bwg = bw[gid]
-    px = x0[gid] + local % bwg
-    py = y0[gid] + local // bwg
-    return gid, py * width + px, px, py
+    gid = torch.repeat_interleave(torch.arange(m, device=device), counts, output_size=total)
+    local = torch.arange(total, device=device) - (torch.cumsum(counts, 0) - counts)[gid]
+    ntx_g = ntx[gid]
+    tile = (ty0[gid] + local // ntx_g) * tiles_x + tx0[gid] + local % ntx_g
+    # stable: instances of a tile stay in depth order (gid is the depth rank)
+    tile, perm = torch.sort(tile, stable=True)
+    gid = gid[perm]
+
+    ntiles = tiles_x * tiles_y
+    tcount = torch.bincount(tile, minlength=ntiles)
+    nchunks = (tcount + CHUNK - 1) // CHUNK
+    chunk_end = torch.cumsum(nchunks, 0)
+    chunk_start = chunk_end - nchunks
+    nc = int(chunk_end[-1]) if ntiles else 0
+    tile_start = torch.cumsum(tcount, 0) - tcount
+    slot = chunk_start[tile] * CHUNK + torch.arange(total, device=device) - tile_start[tile]
+    slot_gid = torch.full((nc * CHUNK,), m, dtype=torch.long, device=device)
+    slot_gid[slot] = gid
+    chunk_tile = torch.repeat_interleave(torch.arange(ntiles, device=device), nchunks,
+                                         output_size=nc)
+    origin = torch.stack([chunk_tile % tiles_x, chunk_tile // tiles_x], 1) * TILE
+    return _Layout(slot_gid, chunk_tile, chunk_start[chunk_tile], chunk_end[chunk_tile] - 1,
+                   origin, tiles_x, tiles_y)
 
 
-# --- compositing -------------------------------------------------------------------------
-# Per-Gaussian parameters the compositing reads, one row per visible Gaussian, depth-sorted:
-# u, v, conic A, B, C, opacity, r, g, b, z.
+def _split(layout: _Layout) -> list[_Layout]:
+    """The layout cut at tile boundaries into pieces of at most ``_MAX_SLOT_PIXELS``."""
+    nc = layout.chunk_tile.shape[0]
+    per = max(1, _MAX_SLOT_PIXELS // (CHUNK * TILE * TILE))
+    if nc <= per:
+        return [layout]
+    pieces, lo = [], 0
+    firsts = layout.chunk_first
+    while lo < nc:
+        hi = min(nc, lo + per)
+        if hi < nc:  # back up to the first chunk of the tile that hi falls in
+            cut = int(firsts[hi])
+            hi = cut if cut > lo else int(layout.chunk_last[hi]) + 1
+        pieces.append(_Layout(layout.slot_gid[lo * CHUNK:hi * CHUNK], layout.chunk_tile[lo:hi],
+                              layout.chunk_first[lo:hi] - lo, layout.chunk_last[lo:hi] - lo,
+                              layout.origin[lo:hi], layout.tiles_x, layout.tiles_y))
+        lo = hi
+    return pieces
+
+
+# Per-Gaussian parameters the compositing reads, one row per visible Gaussian in depth
+# order: u, v, conic A, B, C, opacity, r, g, b, z.
 _NPARAM = 10
 
 
-def _pair_alpha(params: Tensor, gid: Tensor, px: Tensor, py: Tensor):
-    """Per-pair ``(alpha, dx, dy, gauss, rows)`` (``alpha`` clamped to ``ALPHA_MAX``)."""
-    rows = params[gid]  # [P, 10]
-    dx = px.to(params.dtype) + 0.5 - rows[:, 0]
-    dy = py.to(params.dtype) + 0.5 - rows[:, 1]
-    power = -0.5 * (rows[:, 2] * dx * dx + rows[:, 4] * dy * dy) - rows[:, 3] * dx * dy
-    gauss = torch.exp(power.clamp_max(0.0))
-    alpha = (rows[:, 5] * gauss).clamp_max(ALPHA_MAX)
-    return alpha, dx, dy, gauss, rows
+def _offsets(layout: _Layout, dtype):
+    """Pixel-centre coordinates of the chunks' tiles: ``(px [C, TILE, 1], py [C, TILE, 1])``."""
+    k = torch.arange(TILE, device=layout.origin.device, dtype=dtype) + 0.5
+    org = layout.origin.to(dtype)
+    return (org[:, 0:1] + k)[:, :, None], (org[:, 1:2] + k)[:, :, None]
 
 
-def _segment_bounds(pix: Tensor, npix: int):
-    """For pairs sorted by pixel: index of each pair's first and last pair of its pixel."""
-    counts = torch.bincount(pix, minlength=npix)
-    ends = torch.cumsum(counts, 0)
-    return (ends - counts)[pix], ends[pix] - 1
+def _slots(params: Tensor, layout: _Layout) -> Tensor:
+    """Per-slot parameters ``[_NPARAM, C, CHUNK]`` (zeros in the padding)."""
+    padded = torch.cat([params.T, params.new_zeros(_NPARAM, 1)], 1)  # [10, M + 1]
+    return padded.index_select(1, layout.slot_gid).reshape(_NPARAM, -1, CHUNK)
 
 
-def _transmittance(alpha: Tensor, first: Tensor):
-    """``(T [P], keep [P])``: transmittance in front of each pair and whether the pair is
-    composited (before its pixel's early stop); pairs sorted by pixel, then depth."""
-    log1m = torch.log1p(-alpha.double())
-    cs = torch.cumsum(log1m, 0)
-    excl = cs - log1m
-    excl = excl - excl[first]
-    keep = (excl + log1m) >= _LOG_T_MIN
-    return torch.exp(excl).to(alpha.dtype), keep
+def _alpha(sp: Tensor, px: Tensor, py: Tensor):
+    """``(alpha, gauss, dx, dy)``: ``alpha, gauss [C, TILE*TILE, CHUNK]`` (pixel index
+    ``i * TILE + j`` for row ``i``, column ``j``), ``dx, dy [C, TILE, CHUNK]``."""
+    u, v, ca, cb, cc, op = sp[0], sp[1], sp[2], sp[3], sp[4], sp[5]  # [C, CHUNK]
+    dx = px - u[:, None, :]  # [C, TILE(j), CHUNK]
+    dy = py - v[:, None, :]  # [C, TILE(i), CHUNK]
+    qx = (-0.5 * ca)[:, None, :] * dx * dx
+    qy = (-0.5 * cc)[:, None, :] * dy * dy
+    by = (-cb)[:, None, :] * dy
+    power = qy[:, :, None] + qx[:, None] + by[:, :, None] * dx[:, None]  # [C, TILE, TILE, CHUNK]
+    gauss = torch.exp(power.clamp_max_(0.0)).reshape(u.shape[0], TILE * TILE, CHUNK)
+    alpha = (op[:, None, :] * gauss).clamp_max_(ALPHA_MAX)
+    alpha = torch.where(alpha >= ALPHA_MIN, alpha, torch.zeros_like(alpha))
+    return alpha, gauss, dx, dy
+
+
+def _features(sp: Tensor) -> Tensor:
+    """Per-slot ``(r, g, b, 1, z)`` as ``[C, CHUNK, 5]``; padding slots are 0."""
+    ones = (sp[5] > 0).to(sp.dtype)  # padding has opacity 0
+    return torch.stack([sp[6], sp[7], sp[8], ones, sp[9]], -1)
+
+
+def _transmittance(alpha: Tensor, layout: _Layout):
+    """``(T, keep)`` ``[C, P, CHUNK]``: transmittance in front of each slot and whether it is
+    composited (before its pixel's early stop)."""
+    log1m = torch.log1p(-alpha)
+    cs = torch.cumsum(log1m, -1)
+    total = cs[:, :, -1]  # [C, P]
+    # carry: the sum of the earlier chunks of the same tile (float64: a global cumsum)
+    acc = torch.cumsum(total.double(), 0)
+    excl = acc - total
+    carry = (excl - excl[layout.chunk_first]).to(alpha.dtype)
+    log_incl = cs + carry[:, :, None]
+    keep = log_incl >= _LOG_T_MIN
+    return torch.exp(log_incl - log1m), keep
+
+
+def _scatter_tiles(chunk_out: Tensor, layout: _Layout, width: int, height: int) -> Tensor:
+    """Per-chunk sums ``[C, P, K]`` -> image ``[K, H, W]``."""
+    k = chunk_out.shape[-1]
+    ntiles = layout.tiles_x * layout.tiles_y
+    tiles = chunk_out.new_zeros(ntiles, TILE * TILE * k)
+    tiles.index_add_(0, layout.chunk_tile, chunk_out.reshape(-1, TILE * TILE * k))
+    img = tiles.reshape(layout.tiles_y, layout.tiles_x, TILE, TILE, k).permute(4, 0, 2, 1, 3)
+    return img.reshape(k, layout.tiles_y * TILE, layout.tiles_x * TILE)[:, :height, :width]
+
+
+def _gather_tiles(grad_img: Tensor, layout: _Layout) -> Tensor:
+    """Image gradient ``[K, H, W]`` -> per-chunk ``[C, P, K]`` (zero outside the image)."""
+    k, height, width = grad_img.shape
+    th, tw = layout.tiles_y * TILE, layout.tiles_x * TILE
+    g = torch.nn.functional.pad(grad_img, (0, tw - width, 0, th - height))
+    g = g.reshape(k, layout.tiles_y, TILE, layout.tiles_x, TILE).permute(1, 3, 2, 4, 0)
+    g = g.reshape(layout.tiles_x * layout.tiles_y, TILE * TILE * k)
+    return g.index_select(0, layout.chunk_tile).reshape(-1, TILE * TILE, k)
+
+
+def _forward_blocks(params: Tensor, layout: _Layout):
+    sp = _slots(params, layout)
+    px, py = _offsets(layout, params.dtype)
+    alpha, gauss, dx, dy = _alpha(sp, px, py)
+    trans, keep = _transmittance(alpha, layout)
+    w = torch.where(keep, alpha * trans, torch.zeros_like(alpha))
+    feats = _features(sp)
+    return torch.bmm(w, feats), (sp, alpha, gauss, dx, dy, trans, keep, w, feats)
 
 
 class _Composite(torch.autograd.Function):
-    """Front-to-back compositing of depth-ordered (Gaussian, pixel) pairs with a hand-written
-    backward. Input ``params [M, 10]`` (see ``_NPARAM``); output ``[npix, 5]``: the sums of
-    ``w_i (r, g, b, 1, z)`` per pixel, ``w_i = alpha_i T_i``."""
+    """Front-to-back compositing of the instances of ``layout``, with a hand-written
+    backward. ``params [M, 10]`` (see ``_NPARAM``) -> ``[5, H, W]``: the per-pixel sums of
+    ``w_i (r, g, b, 1, z)``, ``w_i = alpha_i T_i``."""
 
     @staticmethod
-    def forward(ctx, params, gid, px, py, pix, npix):
-        alpha, dx, dy, gauss, rows = _pair_alpha(params, gid, px, py)
-        first, last = _segment_bounds(pix, npix)
-        trans, keep = _transmittance(alpha, first)
-        w = alpha * trans * keep
-        feats = torch.cat([rows[:, 6:9], torch.ones_like(w)[:, None], rows[:, 9:10]], 1)
-        out = torch.zeros(npix, 5, dtype=params.dtype, device=params.device)
-        out.index_add_(0, pix, feats * w[:, None])
-        ctx.save_for_backward(params, gid, pix, first, last, alpha, dx, dy, gauss, trans,
-                              keep, w, feats)
-        ctx.npix = npix
-        return out
+    def forward(ctx, params, layout, width, height):
+        out, saved = _forward_blocks(params, layout)
+        ctx.layout, ctx.m = layout, params.shape[0]
+        ctx.save_for_backward(*saved)
+        return _scatter_tiles(out, layout, width, height)
 
     @staticmethod
-    def backward(ctx, grad_out):
-        (params, gid, pix, first, last, alpha, dx, dy, gauss, trans, keep, w,
-         feats) = ctx.saved_tensors
-        g = grad_out[pix]  # [P, 5]
-        h = (g * feats).sum(1)
-        # S_i = sum_{j > i, same pixel} h_j w_j, by a cumulative sum in float64.
-        cs = torch.cumsum((h * w).double(), 0)
-        suffix = (cs[last] - cs).to(h.dtype)
+    def backward(ctx, grad_img):
+        sp, alpha, gauss, dx, dy, trans, keep, w, feats = ctx.saved_tensors
+        layout = ctx.layout
+        g = _gather_tiles(grad_img.contiguous(), layout)  # [C, P, 5]
+        h = torch.bmm(g, feats.transpose(1, 2))  # [C, P, CHUNK]: d loss / d (w_i) per pixel
+        grad_f = torch.bmm(w.transpose(1, 2), g)  # [C, CHUNK, 5]
+        # S_i = sum over the slots behind i (same pixel) of h_j w_j
+        hw = h * w
+        cs = torch.cumsum(hw, -1)
+        total = cs[:, :, -1]
+        acc = torch.cumsum(total.double(), 0)
+        behind = (acc[layout.chunk_last] - acc).to(h.dtype)  # later chunks of the tile
+        suffix = (total + behind)[:, :, None] - cs
         grad_alpha = torch.where(keep, trans * h - suffix / (1 - alpha), torch.zeros_like(h))
-        rows = params[gid]
-        unclamped = rows[:, 5] * gauss < ALPHA_MAX
-        grad_alpha = grad_alpha * unclamped
-        grad_power = grad_alpha * alpha
-        conic_a, conic_b, conic_c = rows[:, 2], rows[:, 3], rows[:, 4]
-        gp = torch.stack([
-            grad_power * (conic_a * dx + conic_b * dy),
-            grad_power * (conic_b * dx + conic_c * dy),
-            -0.5 * grad_power * dx * dx,
-            -grad_power * dx * dy,
-            -0.5 * grad_power * dy * dy,
-            grad_alpha * gauss,
-        ], 1)
-        gf = g[:, [0, 1, 2, 4]] * w[:, None]
-        grad_rows = torch.cat([gp, gf], 1)
-        grad_params = torch.zeros_like(params).index_add_(0, gid, grad_rows)
-        return grad_params, None, None, None, None, None
-
-
-def _composite_nograd(params, gid, px, py, pix, npix):
-    alpha, _, _, _, rows = _pair_alpha(params, gid, px, py)
-    first, _ = _segment_bounds(pix, npix)
-    trans, keep = _transmittance(alpha, first)
-    w = alpha * trans * keep
-    feats = torch.cat([rows[:, 6:9], torch.ones_like(w)[:, None], rows[:, 9:10]], 1)
-    return torch.zeros(npix, 5, dtype=params.dtype, device=params.device).index_add_(
-        0, pix, feats * w[:, None])
+        live = (alpha > 0) & (alpha < ALPHA_MAX)  # not cut at 1/255, not clamped at 0.99
+        grad_alpha = torch.where(live, grad_alpha, torch.zeros_like(grad_alpha))
+        grad_op = (grad_alpha * gauss).sum(1)  # [C, CHUNK]
+        gp = (grad_alpha * alpha).reshape(-1, TILE, TILE, CHUNK)  # d loss / d power
+        gp_x = gp.sum(1)  # [C, TILE(j), CHUNK]
+        gp_y = gp.sum(2)  # [C, TILE(i), CHUNK]
+        s_x = (gp_x * dx).sum(1)
+        s_xx = (gp_x * dx * dx).sum(1)
+        s_y = (gp_y * dy).sum(1)
+        s_yy = (gp_y * dy * dy).sum(1)
+        s_xy = ((gp * dx[:, None]).sum(2) * dy).sum(1)
+        ca, cb, cc = sp[2], sp[3], sp[4]
+        grads = torch.stack([
+            ca * s_x + cb * s_y, cb * s_x + cc * s_y,  # u, v
+            -0.5 * s_xx, -s_xy, -0.5 * s_yy,  # conic
+            grad_op, grad_f[..., 0], grad_f[..., 1], grad_f[..., 2], grad_f[..., 4],
+        ]).reshape(_NPARAM, -1)
+        grad_params = grads.new_zeros(_NPARAM, ctx.m + 1).index_add_(1, layout.slot_gid, grads)
+        return grad_params[:, :-1].T, None, None, None
 
 
 def _render_torch(cloud: GaussianCloud, camera: Camera, background: Tensor,
                   viewmat: Tensor) -> RenderOutput:
     width, height = camera.width, camera.height
-    npix = width * height
     proj = _project(cloud, camera, viewmat)
     means2d = proj.means2d
     if means2d.requires_grad:
@@ -311,56 +409,25 @@ def _render_torch(cloud: GaussianCloud, camera: Camera, background: Tensor,
         visible = torch.nonzero(proj.radii > 0)[:, 0]
         visible = visible[opac.detach()[visible] >= ALPHA_MIN]
         order = visible[torch.argsort(proj.depths.detach()[visible], stable=True)]
-        x0, x1, y0, y1 = _boxes(proj, opac.detach(), order, width, height)
+        layout = _layout(*_extents(proj, opac.detach(), order, width, height), width, height)
 
     params = torch.cat([means2d[order], proj.conics[order], opac[order, None],
                         cloud.rgb[order], proj.depths[order, None]], 1)  # [M, 10]
     grad = torch.is_grad_enabled() and params.requires_grad
-
-    out = torch.zeros(npix, 5, dtype=params.dtype, device=params.device)
-    for band_lo, band_hi in _bands(x0, x1, y0, y1, height):
-        with torch.no_grad():
-            by0, by1 = y0.clamp_min(band_lo), y1.clamp_max(band_hi - 1)
-            gid, pix, px, py = _candidate_pairs(x0, x1, by0, by1, width)
-            alpha = _pair_alpha(params.detach(), gid, px, py)[0]
-            sel = torch.nonzero(alpha >= ALPHA_MIN)[:, 0]
-            # Stable sort by pixel keeps the depth order within each pixel.
-            pix_sorted, perm = torch.sort(pix[sel], stable=True)
-            sel = sel[perm]
-            gid, px, py = gid[sel], px[sel], py[sel]
+    out = None
+    for piece in _split(layout):
         if grad:
-            out = out + _Composite.apply(params, gid, px, py, pix_sorted, npix)
+            part = _Composite.apply(params, piece, width, height)
         else:
-            out = out + _composite_nograd(params, gid, px, py, pix_sorted, npix)
-
-    out = out.T.reshape(5, height, width)
+            with torch.no_grad():
+                blocks, _ = _forward_blocks(params, piece)
+                part = _scatter_tiles(blocks, piece, width, height)
+        out = part if out is None else out + part
+    if out is None:
+        out = params.new_zeros(5, height, width)
     acc = out[3:4]
     image = out[:3] + (1 - acc) * background[:, None, None]
     return RenderOutput(image, acc, out[4:5], means2d, proj.radii)
-
-
-def _bands(x0, x1, y0, y1, height):
-    """Row bands ``[lo, hi)`` with at most about ``_MAX_CANDIDATES`` candidate pairs each."""
-    with torch.no_grad():
-        bw = (x1 - x0 + 1).clamp_min(0)
-        bh = (y1 - y0 + 1).clamp_min(0)
-        total = int((bw * bh).sum())
-        if total <= _MAX_CANDIDATES:
-            return [(0, height)]
-        # candidates per row, from a difference array over the rows each box covers
-        per_row = torch.zeros(height + 1, dtype=torch.long, device=bw.device)
-        live = bh > 0
-        per_row.index_add_(0, y0[live], bw[live])
-        per_row.index_add_(0, y1[live] + 1, -bw[live])
-        per_row = torch.cumsum(per_row, 0)[:height].tolist()
-    bands, lo, acc = [], 0, 0
-    for row, n in enumerate(per_row):
-        if acc and acc + n > _MAX_CANDIDATES:
-            bands.append((lo, row))
-            lo, acc = row, 0
-        acc += n
-    bands.append((lo, height))
-    return bands
 
 
 # --- gsplat backend ----------------------------------------------------------------------

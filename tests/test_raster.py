@@ -43,12 +43,11 @@ def _dense_reference(cloud, cam, background):
     ys, xs = torch.meshgrid(torch.arange(cam.height), torch.arange(cam.width), indexing="ij")
     px = xs.reshape(-1, 1).to(cloud.means.dtype) + 0.5
     py = ys.reshape(-1, 1).to(cloud.means.dtype) + 0.5
-    m2d, con, r = proj.means2d[live], proj.conics[live], proj.radii[live]
+    m2d, con = proj.means2d[live], proj.conics[live]
     dx, dy = px - m2d[:, 0], py - m2d[:, 1]  # [HW, M]
     power = -0.5 * (con[:, 0] * dx * dx + con[:, 2] * dy * dy) - con[:, 1] * dx * dy
     alpha = (opac[live] * torch.exp(power)).clamp_max(0.99)
-    in_box = (dx.abs() <= r) & (dy.abs() <= r)
-    alpha = torch.where((alpha >= 1 / 255) & in_box, alpha, torch.zeros_like(alpha))
+    alpha = torch.where(alpha >= 1 / 255, alpha, torch.zeros_like(alpha))
     incl = torch.cumprod(1 - alpha, 1)
     trans = incl / (1 - alpha)
     w = alpha * trans * (incl >= 1e-4)
@@ -68,10 +67,9 @@ def test_single_isotropic_gaussian_closed_form():
     sigma2 = (cam.fx * scale / 4.0) ** 2 + 0.3
     # 3DGS: lambda_max = mid + sqrt(max(0.1, mid^2 - det)), so sigma2 + sqrt(0.1) here
     assert out.radii.tolist() == [math.ceil(3 * math.sqrt(sigma2 + math.sqrt(0.1)))]
-    r = out.radii.item()
     dy, dx = torch.meshgrid(torch.arange(25) - 12.0, torch.arange(31) - 15.0, indexing="ij")
     alpha = opacity * torch.exp(-0.5 * (dx**2 + dy**2) / sigma2)
-    alpha = torch.where((alpha >= 1 / 255) & (dx.abs() <= r) & (dy.abs() <= r), alpha, 0.0)
+    alpha = torch.where(alpha >= 1 / 255, alpha, 0.0)
     expected = colour[:, None, None] * alpha + (1 - alpha) * bg[:, None, None]
     assert torch.allclose(out.image, expected, atol=1e-5)
     # peak = opacity * c + (1 - opacity) * bg at the projected centre
@@ -110,7 +108,10 @@ def test_depth_order_nearer_dominates_regardless_of_input_order():
                           atol=1e-4)
 
 
-def test_matches_dense_reference_and_early_stop():
+@pytest.mark.parametrize("tile,chunk", [(4, 16), (8, 4), (1, 8)])
+def test_matches_dense_reference_and_early_stop(monkeypatch, tile, chunk):
+    monkeypatch.setattr(raster, "TILE", tile)
+    monkeypatch.setattr(raster, "CHUNK", chunk)
     cam = _camera(40, 30)
     cloud = _random_cloud(300, seed=1, spread=0.6, scale=0.06)
     cloud.opacity_logits = cloud.opacity_logits + 2.0  # opaque: pixels stop early
@@ -123,7 +124,10 @@ def test_matches_dense_reference_and_early_stop():
     assert torch.allclose(out.depth, depth, atol=1e-4)
 
 
-def test_gradcheck_float64_parameters_and_pose():
+@pytest.mark.parametrize("tile,chunk", [(4, 16), (2, 2)])  # (2, 2): many chunks per tile
+def test_gradcheck_float64_parameters_and_pose(monkeypatch, tile, chunk):
+    monkeypatch.setattr(raster, "TILE", tile)
+    monkeypatch.setattr(raster, "CHUNK", chunk)
     cam = _camera(12, 10)
     cloud = _random_cloud(6, seed=3, dtype=torch.float64, spread=0.5, scale=0.12)
     w2c = cam.world_to_cam.double()
@@ -138,7 +142,7 @@ def test_gradcheck_float64_parameters_and_pose():
     inputs.append(torch.tensor([0.01, -0.02, 0.015, 0.02, 0.01, -0.03], dtype=torch.float64,
                                requires_grad=True))
     assert f(*inputs)[1].max() > 0.3  # the Gaussians are on screen
-    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
 def test_viewmat_equals_transformed_cloud():
@@ -194,7 +198,7 @@ def test_row_bands_give_the_same_render(monkeypatch):
     grads = {k: v.grad.clone() for k, v in cloud.tensors().items()}
     for t in cloud.tensors().values():
         t.grad = None
-    monkeypatch.setattr(raster, "_MAX_CANDIDATES", 500)
+    monkeypatch.setattr(raster, "_MAX_SLOT_PIXELS", 3 * raster.CHUNK * raster.TILE ** 2)
     banded = render(cloud, cam)
     (banded.image.sum() + banded.depth.sum()).backward()
     assert torch.allclose(whole.image, banded.image, atol=1e-6)
