@@ -1,0 +1,134 @@
+"""The anomaly map of SplatPose: a query compared with its anomaly-free render.
+
+``map = rgb_weight * sum_c (q_c - r_c)^2  +  sum_l upsample( sum_c (F_l(q)_c - F_l(r)_c)^2 )``
+
+computed at ``size x size`` (224 in the paper), the layers ``l`` of the extractor's pyramid
+added with equal weight, then blurred by a Gaussian of sigma 4. The image score is the
+map's maximum. Larger is more anomalous; the values are not normalised (a threshold is
+calibrated on normal views elsewhere, never on test data).
+"""
+
+from __future__ import annotations
+
+import math
+
+import kornia
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .features import FeatureExtractor
+
+
+def _as_batch(x: Tensor, name: str, channels: int | None) -> tuple[Tensor, bool]:
+    """``[C, H, W]`` -> ``[1, C, H, W]``; returns the tensor and whether it was unbatched."""
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a tensor, got {type(x).__name__}")
+    single = x.dim() == 3
+    if single:
+        x = x.unsqueeze(0)
+    if x.dim() != 4 or (channels is not None and x.shape[1] != channels):
+        want = f"[{channels}, H, W] or [B, {channels}, H, W]" if channels else "[C, H, W]"
+        raise ValueError(f"{name} must be {want}, got {tuple(x.shape)}")
+    return x, single
+
+
+def _resize(x: Tensor, size: tuple[int, int]) -> Tensor:
+    """Bilinear resize of ``[B, C, H, W]``, antialiased when shrinking."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+
+
+def gaussian_blur(amap: Tensor, sigma: float) -> Tensor:
+    """Blur ``[B, 1, H, W]`` with a Gaussian of ``sigma`` px, kernel ``2*ceil(4 sigma)+1``
+    (scipy's ``gaussian_filter`` truncation), reflected borders (kornia)."""
+    k = 2 * math.ceil(4.0 * sigma) + 1
+    return kornia.filters.gaussian_blur2d(amap, (k, k), (sigma, sigma), border_type="reflect")
+
+
+def anomaly_map(
+    query: Tensor,
+    render: Tensor,
+    extractor: FeatureExtractor,
+    *,
+    size: int = 224,
+    blur_sigma: float | None = 4.0,
+    rgb_weight: float = 1.0,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """The paper's anomaly map of ``query`` against its anomaly-free ``render``.
+
+    Args:
+        query: ``[3, H, W]`` or ``[B, 3, H, W]`` RGB in [0, 1].
+        render: the same batch of renders at the query's pose (any ``H', W'``); clamped
+            to [0, 1] first.
+        extractor: a :class:`~core.features.FeatureExtractor` (its ``pyramid`` layers).
+        size: both images are resized to ``size x size`` (bilinear, antialiased).
+        blur_sigma: Gaussian blur of the summed map, in pixels of the ``size`` grid;
+            ``None`` or 0 for none.
+        rgb_weight: weight of the RGB term (the feature layers have weight 1 each).
+        mask: optional ``[1, H, W]``, ``[H, W]`` or ``[B, 1, H, W]`` weights in [0, 1]
+            (e.g. the render's alpha), resized to ``size`` and multiplied into the map
+            after the blur. Off by default: it suppresses background differences, but
+            also any defect that lies outside the render's silhouette (excess material).
+
+    Returns:
+        ``[size, size]`` (or ``[B, size, size]``) float32, >= 0, on the query's device;
+        exactly 0 where query and render are identical.
+
+    Example:
+        >>> fx = FeatureExtractor()
+        >>> img = torch.rand(3, 400, 400)
+        >>> float(anomaly_map(img, img, fx).max())
+        0.0
+    """
+    q, single = _as_batch(query, "query", 3)
+    r, _ = _as_batch(render, "render", 3)
+    if q.shape[0] != r.shape[0]:
+        raise ValueError(f"query and render batch sizes differ: {q.shape[0]} vs {r.shape[0]}")
+    if size < 1:
+        raise ValueError(f"size must be positive, got {size}")
+    out_device = q.device
+    dev = extractor.device
+    hw = (size, size)
+    with torch.no_grad():
+        q = _resize(q.to(dev, torch.float32), hw)
+        r = _resize(r.to(dev, torch.float32).clamp(0.0, 1.0), hw)
+        amap = rgb_weight * (q - r).square().sum(dim=1, keepdim=True)  # [B, 1, S, S]
+        feats = extractor.pyramid(torch.cat([q, r]))
+        for f in feats:
+            fq, fr = f.chunk(2)
+            d = (fq - fr).square().sum(dim=1, keepdim=True)
+            amap = amap + F.interpolate(d, size=hw, mode="bilinear", align_corners=False)
+        if blur_sigma:
+            amap = gaussian_blur(amap, float(blur_sigma))
+        if mask is not None:
+            m = mask.unsqueeze(0) if mask.dim() == 2 else mask
+            m, _ = _as_batch(m, "mask", 1)
+            if m.shape[0] not in (1, amap.shape[0]):
+                raise ValueError(f"mask batch {m.shape[0]} does not match {amap.shape[0]}")
+            amap = amap * _resize(m.to(dev, torch.float32), hw)
+        amap = amap.squeeze(1).to(out_device)
+    return amap[0] if single else amap
+
+
+def image_score(amap: Tensor) -> Tensor:
+    """The image-level anomaly score: the map's maximum (``[H, W]`` -> scalar,
+    ``[B, H, W]`` -> ``[B]``)."""
+    if amap.dim() not in (2, 3):
+        raise ValueError(f"expected a map [H, W] or [B, H, W], got {tuple(amap.shape)}")
+    return amap.amax(dim=(-2, -1))
+
+
+def resize_map(amap: Tensor, size: int | tuple[int, int]) -> Tensor:
+    """Resize a map ``[h, w]`` or ``[B, h, w]`` back to an image's ``(H, W)`` (bilinear),
+    e.g. to compare it with a ground-truth mask at the input resolution."""
+    if amap.dim() not in (2, 3):
+        raise ValueError(f"expected a map [H, W] or [B, H, W], got {tuple(amap.shape)}")
+    hw = (size, size) if isinstance(size, int) else tuple(int(s) for s in size)
+    x = amap.reshape(-1, 1, *amap.shape[-2:])
+    if tuple(x.shape[-2:]) != hw:
+        x = F.interpolate(x, size=hw, mode="bilinear", align_corners=False,
+                          antialias=x.shape[-2] > hw[0] or x.shape[-1] > hw[1])
+    return x.reshape(*amap.shape[:-2], *hw)
