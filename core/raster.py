@@ -282,19 +282,25 @@ def _slots(params: Tensor, layout: _Layout) -> Tensor:
 
 
 def _alpha(sp: Tensor, px: Tensor, py: Tensor):
-    """``(alpha, gauss, dx, dy)``: ``alpha, gauss [C, TILE*TILE, CHUNK]`` (pixel index
-    ``i * TILE + j`` for row ``i``, column ``j``), ``dx, dy [C, TILE, CHUNK]``."""
+    """``(alpha, dx, dy)``: ``alpha [C, TILE*TILE, CHUNK]`` (pixel ``i * TILE + j`` of the
+    tile for row ``i``, column ``j``; 0 below ``ALPHA_MIN``), ``dx, dy [C, TILE, CHUNK]``
+    from the Gaussian's centre to the pixel columns' and rows' centres."""
     u, v, ca, cb, cc, op = sp[0], sp[1], sp[2], sp[3], sp[4], sp[5]  # [C, CHUNK]
     dx = px - u[:, None, :]  # [C, TILE(j), CHUNK]
     dy = py - v[:, None, :]  # [C, TILE(i), CHUNK]
-    qx = (-0.5 * ca)[:, None, :] * dx * dx
-    qy = (-0.5 * cc)[:, None, :] * dy * dy
+    hx = (-0.5 * ca)[:, None, :] * dx
     by = (-cb)[:, None, :] * dy
-    power = qy[:, :, None] + qx[:, None] + by[:, :, None] * dx[:, None]  # [C, TILE, TILE, CHUNK]
-    gauss = torch.exp(power.clamp_max_(0.0)).reshape(u.shape[0], TILE * TILE, CHUNK)
-    alpha = (op[:, None, :] * gauss).clamp_max_(ALPHA_MAX)
-    alpha = torch.where(alpha >= ALPHA_MIN, alpha, torch.zeros_like(alpha))
-    return alpha, gauss, dx, dy
+    qy = (-0.5 * cc)[:, None, :] * dy * dy
+    # power = -0.5 A dx^2 - B dx dy - 0.5 C dy^2 = dx (hx + by) + qy, in place from here on
+    power = hx[:, None, :, :] + by[:, :, None, :]  # [C, TILE(i), TILE(j), CHUNK]
+    power.mul_(dx[:, None, :, :]).add_(qy[:, :, None, :])
+    alpha = power.exp_().mul_(op[:, None, None, :]).clamp_max_(ALPHA_MAX)
+    alpha = alpha.view(u.shape[0], TILE * TILE, CHUNK)
+    # x if x > nextafter(ALPHA_MIN, 0) else 0: a single pass (``where`` is slow on CPU)
+    below = float(torch.nextafter(torch.tensor(ALPHA_MIN, dtype=alpha.dtype),
+                                  torch.tensor(0.0, dtype=alpha.dtype)))
+    torch.nn.functional.threshold_(alpha, below, 0.0)
+    return alpha, dx, dy
 
 
 def _features(sp: Tensor) -> Tensor:
@@ -303,19 +309,40 @@ def _features(sp: Tensor) -> Tensor:
     return torch.stack([sp[6], sp[7], sp[8], ones, sp[9]], -1)
 
 
-def _transmittance(alpha: Tensor, layout: _Layout):
-    """``(T, keep)`` ``[C, P, CHUNK]``: transmittance in front of each slot and whether it is
-    composited (before its pixel's early stop)."""
-    log1m = torch.log1p(-alpha)
-    cs = torch.cumsum(log1m, -1)
-    total = cs[:, :, -1]  # [C, P]
-    # carry: the sum of the earlier chunks of the same tile (float64: a global cumsum)
+def _carry(total: Tensor, first: Tensor) -> Tensor:
+    """Exclusive cumulative sum ``[C, P]`` over the chunks of each tile (``first`` [C]: the
+    tile's first chunk), in float64: a cumulative sum over all chunks, less its value at
+    the tile's start."""
     acc = torch.cumsum(total.double(), 0)
     excl = acc - total
-    carry = (excl - excl[layout.chunk_first]).to(alpha.dtype)
-    log_incl = cs + carry[:, :, None]
-    keep = log_incl >= _LOG_T_MIN
-    return torch.exp(log_incl - log1m), keep
+    return excl - excl[first]
+
+
+def _transmittance(om: Tensor, layout: _Layout):
+    """``(T_excl, T_incl)`` ``[C, P, CHUNK]`` in front of and behind each slot, from
+    ``om = 1 - alpha``: a cumulative product within each chunk (at most CHUNK factors of
+    at least 0.01: no underflow) times the carry of the earlier chunks of the tile."""
+    incl = torch.cumprod(om, -1)
+    carry = torch.exp(_carry(torch.log(incl[:, :, -1]), layout.chunk_first)).to(om.dtype)
+    incl.mul_(carry[:, :, None])
+    excl = torch.cat([carry[:, :, None], incl[:, :, :-1]], -1)
+    return excl, incl
+
+
+def _forward_blocks(params: Tensor, layout: _Layout, save: bool):
+    """Per-chunk sums ``[C, P, 5]`` of ``w (r, g, b, 1, z)``, and what backward needs."""
+    sp = _slots(params, layout)
+    px, py = _offsets(layout, params.dtype)
+    alpha, dx, dy = _alpha(sp, px, py)
+    feats = _features(sp)
+    if not save:  # fewer buffers: w = T_excl - T_incl where the pixel has not stopped
+        excl, incl = _transmittance(alpha.neg_().add_(1.0), layout)
+        w = excl.sub_(incl).mul_(incl >= T_MIN)
+        return torch.bmm(w, feats), None
+    excl, incl = _transmittance(1.0 - alpha, layout)
+    trans = excl.mul_(incl >= T_MIN)  # 0 once the pixel has stopped
+    w = alpha * trans
+    return torch.bmm(w, feats), (sp, alpha, dx, dy, trans, w, feats)
 
 
 def _scatter_tiles(chunk_out: Tensor, layout: _Layout, width: int, height: int) -> Tensor:
@@ -338,16 +365,6 @@ def _gather_tiles(grad_img: Tensor, layout: _Layout) -> Tensor:
     return g.index_select(0, layout.chunk_tile).reshape(-1, TILE * TILE, k)
 
 
-def _forward_blocks(params: Tensor, layout: _Layout):
-    sp = _slots(params, layout)
-    px, py = _offsets(layout, params.dtype)
-    alpha, gauss, dx, dy = _alpha(sp, px, py)
-    trans, keep = _transmittance(alpha, layout)
-    w = torch.where(keep, alpha * trans, torch.zeros_like(alpha))
-    feats = _features(sp)
-    return torch.bmm(w, feats), (sp, alpha, gauss, dx, dy, trans, keep, w, feats)
-
-
 class _Composite(torch.autograd.Function):
     """Front-to-back compositing of the instances of ``layout``, with a hand-written
     backward. ``params [M, 10]`` (see ``_NPARAM``) -> ``[5, H, W]``: the per-pixel sums of
@@ -355,30 +372,33 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, params, layout, width, height):
-        out, saved = _forward_blocks(params, layout)
+        out, saved = _forward_blocks(params, layout, save=True)
         ctx.layout, ctx.m = layout, params.shape[0]
         ctx.save_for_backward(*saved)
         return _scatter_tiles(out, layout, width, height)
 
     @staticmethod
     def backward(ctx, grad_img):
-        sp, alpha, gauss, dx, dy, trans, keep, w, feats = ctx.saved_tensors
+        sp, alpha, dx, dy, trans, w, feats = ctx.saved_tensors
         layout = ctx.layout
         g = _gather_tiles(grad_img.contiguous(), layout)  # [C, P, 5]
-        h = torch.bmm(g, feats.transpose(1, 2))  # [C, P, CHUNK]: d loss / d (w_i) per pixel
+        h = torch.bmm(g, feats.transpose(1, 2))  # [C, P, CHUNK]: d loss / d w_i per pixel
         grad_f = torch.bmm(w.transpose(1, 2), g)  # [C, CHUNK, 5]
-        # S_i = sum over the slots behind i (same pixel) of h_j w_j
-        hw = h * w
-        cs = torch.cumsum(hw, -1)
+        # d out / d alpha_i = T_i h_i - S_i / (1 - alpha_i), S_i = sum of h_j w_j over the
+        # slots j behind i in the same pixel (0 once the pixel has stopped, as T_i is).
+        cs = torch.cumsum(h * w, -1)
         total = cs[:, :, -1]
         acc = torch.cumsum(total.double(), 0)
-        behind = (acc[layout.chunk_last] - acc).to(h.dtype)  # later chunks of the tile
-        suffix = (total + behind)[:, :, None] - cs
-        grad_alpha = torch.where(keep, trans * h - suffix / (1 - alpha), torch.zeros_like(h))
-        live = (alpha > 0) & (alpha < ALPHA_MAX)  # not cut at 1/255, not clamped at 0.99
-        grad_alpha = torch.where(live, grad_alpha, torch.zeros_like(grad_alpha))
-        grad_op = (grad_alpha * gauss).sum(1)  # [C, CHUNK]
-        gp = (grad_alpha * alpha).reshape(-1, TILE, TILE, CHUNK)  # d loss / d power
+        behind = (acc[layout.chunk_last] - acc).to(h.dtype)  # the later chunks of the tile
+        tail = (total + behind)[:, :, None]  # before cs (which total views) changes
+        suffix = cs.neg_().add_(tail)
+        grad_alpha = h.mul_(trans).sub_(suffix.div_(1.0 - alpha))
+        # through alpha = min(0.99, op G): nothing where clamped (or cut to 0)
+        live = -torch.nn.functional.threshold(-alpha, -ALPHA_MAX, 0.0)
+        gp = grad_alpha.mul_(live)  # d loss / d power = grad_alpha * alpha
+        op = sp[5]
+        grad_op = gp.sum(1) / torch.where(op > 0, op, torch.ones_like(op))  # [C, CHUNK]
+        gp = gp.view(-1, TILE, TILE, CHUNK)
         gp_x = gp.sum(1)  # [C, TILE(j), CHUNK]
         gp_y = gp.sum(2)  # [C, TILE(i), CHUNK]
         s_x = (gp_x * dx).sum(1)
@@ -420,7 +440,7 @@ def _render_torch(cloud: GaussianCloud, camera: Camera, background: Tensor,
             part = _Composite.apply(params, piece, width, height)
         else:
             with torch.no_grad():
-                blocks, _ = _forward_blocks(params, piece)
+                blocks, _ = _forward_blocks(params, piece, save=False)
                 part = _scatter_tiles(blocks, piece, width, height)
         out = part if out is None else out + part
     if out is None:
