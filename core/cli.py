@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "detect": ("core.commands.detect", "detect anomalies in one image"),
     "synth": ("core.synth", "write procedural MAD-like brick creatures with 3D defects"),
     "dataset": ("core.datasets", "check a MAD-Sim or NeRF-synthetic folder and summarise it"),
+    "serve": ("service.serve", "run the inspection service (HTTP API, uvicorn)"),
+    "demo": ("service.demo", "generate a product, train it through the API, inspect two images"),
 }
 
 

@@ -1,0 +1,237 @@
+"""Product models: create (a training job), list, inspect, tune, delete, download."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+from contextlib import ExitStack
+from typing import Optional
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from ...errors import Problem, bad_input, responses
+from ...jobs import new_id
+from ...registry import ModelEntry, ModelRegistry
+from ...schemas import (PRODUCT_PATTERN, Job, Model, ModelList, ModelPatch, Thresholds,
+                        TrainingOptions)
+from ...uploads import extract_archive, parse_transforms, stage_images, validate_views
+from ..deps import (JobsDep, RegistryDep, SettingsDep, check_fields, read_form,
+                    require_json, require_multipart, text_field)
+
+router = APIRouter(prefix="/models", tags=["models"])
+
+OPTION_FIELDS = ("product", "preset", "size", "iterations", "max_gaussians", "seed")
+_option_props = {
+    "product": {"type": "string", "pattern": PRODUCT_PATTERN,
+                "description": "product name; default: the archive's folder name, else "
+                               "`product`"},
+    "preset": {"type": "string", "enum": ["cpu", "paper"], "default": "cpu",
+               "description": "training preset: `cpu` (minutes on 2 cores) or `paper` "
+                              "(the reference 30k-iteration schedule, for a GPU)"},
+    "size": {"type": "integer", "minimum": 16, "maximum": 4096,
+             "description": "working resolution (image width in pixels)"},
+    "iterations": {"type": "integer", "minimum": 1, "maximum": 1000000},
+    "max_gaussians": {"type": "integer", "minimum": 16, "maximum": 10000000},
+    "seed": {"type": "integer", "minimum": 0},
+}
+TRAIN_BODY = {
+    "required": True,
+    "description": "Posed defect-free views: either `images` + `transforms`, or one "
+                   "`archive`; plus optional training settings.",
+    "content": {"multipart/form-data": {"schema": {
+        "type": "object",
+        "properties": {
+            "images": {"type": "array", "items": {"type": "string", "format": "binary"},
+                       "description": "PNG or JPEG views, each named like its frame's "
+                                      "`file_path` in `transforms`"},
+            "transforms": {"type": "string", "format": "binary",
+                           "description": "NeRF/MAD transforms JSON (file or text): "
+                                          "`camera_angle_x` and `frames[{file_path, "
+                                          "transform_matrix}]` (camera-to-world, OpenGL "
+                                          "axes)"},
+            "archive": {"type": "string", "format": "binary",
+                        "description": "zip or tar(.gz/.bz2/.xz) of a MAD-Sim class folder "
+                                       "or a NeRF-synthetic scene folder"},
+            **_option_props,
+        }}}},
+}
+
+
+def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
+    meta = entry.metadata
+    t = meta.get("training") or {}
+    cfg = meta.get("config") or {}
+    views = None
+    if t.get("train_views") is not None:
+        views = int(t.get("train_views") or 0) + int(t.get("holdout_views") or 0)
+    return Model(id=entry.id, product=entry.product, version=entry.version,
+                 created=meta.get("created"), status="error" if entry.error else "ready",
+                 loaded=entry.detector is not None, error=entry.error or entry.load_error,
+                 gaussians=t.get("gaussians"), training_psnr=t.get("holdout_psnr"),
+                 training_ssim=t.get("holdout_ssim"), training_seconds=t.get("seconds"),
+                 iterations=t.get("iterations"), views=views, size=cfg.get("size"),
+                 thresholds=Thresholds(**registry.thresholds(entry)),
+                 job_id=meta.get("job_id"))
+
+
+@router.post("", status_code=202, response_model=Job,
+             summary="Create a product model from posed defect-free views",
+             description="Validates the upload, then queues a training job and answers "
+                         "`202` with the job and a `Location` header to poll. Training runs "
+                         "in a separate worker process. At most one job per product at a "
+                         "time (409); when the queue is full, 503 with `Retry-After`.",
+             openapi_extra={"requestBody": TRAIN_BODY},
+             responses={**responses(400, 409, 413, 415, 422, 503),
+                        202: {"description": "Job accepted",
+                              "headers": {"Location": {"description": "the job to poll",
+                                                       "schema": {"type": "string"}}}}})
+async def create_model(request: Request, response: Response, settings: SettingsDep,
+                       jobs: JobsDep) -> Job:
+    require_multipart(request)
+    form = await read_form(request, max_files=settings.max_files + 2)
+    try:
+        rec = await _create(form, settings, jobs)
+    finally:
+        await form.close()
+    response.headers["Location"] = f"/jobs/{rec.id}"
+    return Job(**rec.public())
+
+
+async def _create(form, settings, jobs):
+    with ExitStack() as stack:
+        check_fields(form, {"images", "transforms", "archive", *OPTION_FIELDS})
+        raw = {k: v for k in OPTION_FIELDS if (v := text_field(form, k)) not in (None, "")}
+        try:
+            options = TrainingOptions.model_validate(raw)
+        except ValidationError as exc:
+            errors = [{"field": ".".join(map(str, e["loc"])) or "request", "message": e["msg"]}
+                      for e in exc.errors()]
+            raise Problem(422, "; ".join(f"{e['field']}: {e['message']}" for e in errors),
+                          kind="invalid-input", title="Invalid input",
+                          extra={"errors": errors}) from exc
+        config = _train_config(options)
+
+        archives = form.getlist("archive")
+        images = form.getlist("images")
+        transforms = form.getlist("transforms")
+        if archives and (images or transforms):
+            raise bad_input("send either 'archive' or 'images' + 'transforms', not both")
+        if not archives and not (images and transforms):
+            missing = "transforms" if images else "images" if transforms else None
+            raise bad_input(f"missing '{missing}'" if missing else
+                            "no data: send 'images' (the views) with 'transforms' (their "
+                            "poses), or one 'archive' of a dataset folder",
+                            kind="missing-poses" if missing == "transforms" else "invalid-input")
+        if len(archives) > 1 or len(transforms) > 1:
+            raise bad_input("send one 'archive' or one 'transforms'")
+
+        rsv = None
+        if options.product:
+            rsv = stack.enter_context(jobs.reserve(options.product))
+        tmp = jobs.store.uploads / f".tmp-{new_id()}"
+        stack.callback(shutil.rmtree, tmp, True)
+
+        if archives:
+            archive = archives[0]
+            if not isinstance(archive, UploadFile):
+                raise bad_input("'archive' must be a file part")
+            staged = await asyncio.to_thread(extract_archive, archive.file, archive.filename,
+                                             tmp, settings)
+        else:
+            t = transforms[0]
+            meta = parse_transforms(await t.read() if isinstance(t, UploadFile) else t)
+            uploads = []
+            for f in images:
+                if not isinstance(f, UploadFile):
+                    raise bad_input("'images' must be file parts")
+                uploads.append((f.filename or "", await f.read()))
+            staged = await asyncio.to_thread(stage_images, meta, uploads, tmp / "data",
+                                             settings)
+        if rsv is None:
+            rsv = stack.enter_context(jobs.reserve(staged.product_hint or "product"))
+        n_views = await asyncio.to_thread(validate_views, staged.root, config.size,
+                                          settings.min_views)
+        target = jobs.store.upload_dir(rsv.job_id)
+        target.mkdir(parents=True)
+        os.replace(staged.root, target / "data")
+        summary = {"preset": options.preset, "size": config.size,
+                   "iterations": config.iterations, "max_gaussians": config.max_gaussians,
+                   "seed": config.seed}
+        return jobs.submit(rsv, views=n_views, source=staged.source, config=summary,
+                           train_config=config.to_dict())
+
+
+def _train_config(options: TrainingOptions):
+    from core.train import TrainConfig
+
+    try:
+        cfg = TrainConfig.preset(options.preset, size=options.size,
+                                 iterations=options.iterations,
+                                 max_gaussians=options.max_gaussians, seed=options.seed)
+    except (TypeError, ValueError) as exc:
+        raise bad_input(f"training settings: {exc}") from exc
+    if cfg.init_points > cfg.max_gaussians:  # never start above the cap
+        cfg = cfg.with_overrides(init_points=cfg.max_gaussians)
+    return cfg
+
+
+@router.get("", response_model=ModelList, summary="List product models",
+            responses=responses(422))
+async def list_models(registry: RegistryDep,
+                      product: Optional[str] = Query(None, description="only this product")
+                      ) -> ModelList:
+    return ModelList(models=[model_view(e, registry) for e in registry.list(product)])
+
+
+@router.get("/{model_id}", response_model=Model, summary="A product model",
+            responses=responses(404, 422))
+async def get_model(model_id: str, registry: RegistryDep) -> Model:
+    return model_view(registry.get(model_id), registry)
+
+
+@router.patch("/{model_id}", response_model=Model,
+              summary="Change a model's thresholds or sensitivity (no retraining)",
+              description="`image_threshold` and `pixel_threshold` replace the calibrated "
+                          "values; `sensitivity` (0..1) is passed to the detector's "
+                          "`set_thresholds`. `null` goes back to the calibration. Persisted "
+                          "in the model's `model.json`.",
+              responses=responses(404, 409, 415, 422, 501))
+async def patch_model(model_id: str, body: ModelPatch, registry: RegistryDep,
+                      _: None = Depends(require_json)) -> Model:
+    entry = registry.get(model_id)
+    changes = {k: getattr(body, k) for k in body.model_fields_set}
+    if not changes:
+        raise bad_input("nothing to change: send image_threshold, pixel_threshold or "
+                        "sensitivity")
+    await asyncio.to_thread(registry.update_thresholds, entry, changes)
+    return model_view(entry, registry)
+
+
+@router.delete("/{model_id}", status_code=204, summary="Delete a product model",
+               responses=responses(404, 422), response_class=Response)
+async def delete_model(model_id: str, registry: RegistryDep) -> Response:
+    await asyncio.to_thread(registry.delete, model_id)
+    return Response(status_code=204)
+
+
+@router.get("/{model_id}/cloud.ply", summary="The model's Gaussian cloud (3DGS .ply)",
+            description="Standard 3DGS layout (x, y, z, f_dc_0..2, opacity, scale_0..2, "
+                        "rot_0..3), readable by common splat viewers.",
+            response_class=Response,
+            responses={200: {"description": "binary little-endian PLY",
+                             "content": {"application/octet-stream":
+                                         {"schema": {"type": "string", "format": "binary"}}}},
+                       **responses(404, 422)})
+async def get_cloud(model_id: str, registry: RegistryDep) -> Response:
+    entry = registry.get(model_id)
+    try:
+        data = await asyncio.to_thread((entry.path / "cloud.ply").read_bytes)
+    except OSError as exc:
+        raise Problem(404, f"model {model_id} has no cloud.ply ({exc.strerror})",
+                      kind="model-not-found") from exc
+    name = f"{entry.product}-v{entry.version}.ply"
+    return Response(data, media_type="application/octet-stream",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"'})

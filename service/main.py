@@ -1,0 +1,137 @@
+"""The FastAPI app: ``create_app(settings)`` builds it; the lifespan loads the model store,
+recovers the job records, starts the job monitor and, on shutdown, stops the workers.
+
+Run it with ``splatpose serve`` (uvicorn) or ``uvicorn --factory service.main:create_app``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from core import __version__
+
+from . import errors
+from .api.routes import detect, health, jobs, models
+from .jobs import JobManager, JobStore
+from .metrics import Metrics
+from .middleware import RequestContextMiddleware
+from .registry import ModelRegistry
+from .schemas import Problem
+from .settings import Settings
+
+log = logging.getLogger("splatpose.service")
+
+DESCRIPTION = """\
+Pose-agnostic 3D anomaly detection with Gaussian splatting (SplatPose) as an inspection
+service.
+
+1. `POST /models` with posed defect-free views of a product: a training job starts in a
+   worker process (`202`, poll the `Location`).
+2. `GET /jobs/{id}` until `succeeded`; the model is then at `/models/{model_id}`.
+3. `POST /models/{id}/detect` (or `POST /detect` with `model`) with one image in any pose:
+   score, label, estimated pose, anomaly mask and map.
+
+Errors are RFC 9457 problem documents (`application/problem+json`); every response has an
+`X-Request-ID` (the caller's, when it sends one).
+"""
+
+TAGS = [
+    {"name": "models", "description": "Product models: create by training, list, tune, "
+                                      "delete, download the Gaussian cloud."},
+    {"name": "jobs", "description": "Training jobs: status, progress, cancellation."},
+    {"name": "detect", "description": "Inspect an image."},
+    {"name": "health", "description": "Liveness, readiness and Prometheus metrics."},
+]
+
+
+def body_limit(settings: Settings):
+    def limit(method: str, path: str) -> int:
+        if method == "POST" and path.rstrip("/") == "/models":
+            return settings.max_upload_bytes
+        if method == "POST" and path.rstrip("/").endswith("/detect"):
+            return settings.max_image_bytes
+        return 1024 * 1024
+
+    return limit
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    metrics = Metrics()
+    registry = ModelRegistry(settings.model_dir, settings.device)
+    store = JobStore(settings.job_dir)
+    ready = threading.Event()
+
+    def on_model(model_id: str) -> None:
+        entry = registry.add(model_id)
+        if settings.preload:
+            threading.Thread(target=_preload_one, args=(registry, entry), daemon=True,
+                             name=f"splatpose-load-{model_id}").start()
+
+    manager = JobManager(settings, store, on_model, registry.next_version)
+    metrics.watch(manager.counts, registry.count, registry.loaded_count)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.detect_slots = asyncio.Semaphore(settings.detect_concurrency)
+        n = await asyncio.to_thread(registry.scan)
+        await asyncio.to_thread(manager.start)
+        log.info("model store %s: %d models; job store %s", settings.model_dir, n,
+                 settings.job_dir)
+        if settings.preload:
+            def preload():
+                try:
+                    registry.preload()
+                finally:
+                    ready.set()
+
+            threading.Thread(target=preload, daemon=True, name="splatpose-preload").start()
+        else:
+            ready.set()
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(manager.stop)
+            ready.clear()
+
+    app = FastAPI(title="SplatPose inspection service", version=__version__,
+                  description=DESCRIPTION, openapi_tags=TAGS, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.registry = registry
+    app.state.jobs = manager
+    app.state.metrics = metrics
+    app.state.ready = ready
+    errors.install(app)
+    app.add_middleware(RequestContextMiddleware, metrics=metrics,
+                       body_limit=body_limit(settings))
+    for module in (models, jobs, detect, health):
+        app.include_router(module.router)
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version,
+                                 description=app.description, routes=app.routes,
+                                 tags=app.openapi_tags)
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            components["Problem"] = Problem.model_json_schema(
+                ref_template="#/components/schemas/{model}")
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi
+    return app
+
+
+def _preload_one(registry: ModelRegistry, entry) -> None:
+    try:
+        registry.detector(entry)
+    except errors.Problem as exc:
+        log.warning("model %s: %s", entry.id, exc.detail)
+    except Exception:  # noqa: BLE001
+        log.exception("model %s: detector did not load", entry.id)
