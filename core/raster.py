@@ -179,7 +179,7 @@ def _project(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> _Projecte
 # products for the sums. Only the instance list is sorted (not the pixels), no Python loop.
 TILE = 4
 CHUNK = 16
-_MAX_SLOT_PIXELS = 1 << 24  # slot x pixel elements per compositing call (memory bound)
+_MAX_SLOT_PIXELS = 1 << 20  # slot x pixel elements per compositing call: cache-sized pieces
 
 
 def _extents(proj: _Projected, opac: Tensor, order: Tensor, width: int, height: int):
@@ -207,40 +207,55 @@ class _Layout:
     tiles_y: int
 
 
+def _expand(counts: Tensor, total: int):
+    """``(owner, rank)`` [total]: ``counts[i]`` consecutive entries for each ``i``, with
+    ``rank`` counting 0, 1, ... within each owner's run."""
+    device = counts.device
+    owner = torch.repeat_interleave(torch.arange(counts.shape[0], device=device), counts,
+                                    output_size=total)
+    start = (torch.cumsum(counts, 0) - counts).index_select(0, owner)
+    return owner, torch.arange(total, device=device) - start
+
+
 def _layout(x0, x1, y0, y1, width: int, height: int) -> _Layout:
     """The instance lists of the boxes ``[x0, x1] x [y0, y1]`` (Gaussians in depth order)."""
     device = x0.device
     m = x0.shape[0]
     tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
-    tx0, tx1, ty0, ty1 = x0 // TILE, x1 // TILE, y0 // TILE, y1 // TILE
-    ntx = (tx1 - tx0 + 1).clamp_min(0)
-    nty = (ty1 - ty0 + 1).clamp_min(0)
-    ntx = torch.where((x1 >= x0) & (y1 >= y0), ntx, torch.zeros_like(ntx))
-    counts = ntx * nty
-    total = int(counts.sum())
-    gid = torch.repeat_interleave(torch.arange(m, device=device), counts, output_size=total)
-    local = torch.arange(total, device=device) - (torch.cumsum(counts, 0) - counts)[gid]
-    ntx_g = ntx[gid]
-    tile = (ty0[gid] + local // ntx_g) * tiles_x + tx0[gid] + local % ntx_g
-    # stable: instances of a tile stay in depth order (gid is the depth rank)
-    tile, perm = torch.sort(tile, stable=True)
-    gid = gid[perm]
+    tx0, ty0 = x0 // TILE, y0 // TILE
+    empty = (x1 < x0) | (y1 < y0)
+    ntx = (x1 // TILE - tx0 + 1).masked_fill_(empty, 0)
+    nty = (y1 // TILE - ty0 + 1).masked_fill_(empty, 0)
+    # rows of tiles of each Gaussian, then the tiles of each row (no integer division)
+    rows = int(nty.sum())
+    row_gid, row_rank = _expand(nty, rows)
+    row_base = (ty0.index_select(0, row_gid) + row_rank) * tiles_x + tx0.index_select(0, row_gid)
+    row_len = ntx.index_select(0, row_gid)
+    total = int(row_len.sum())
+    inst_row, inst_rank = _expand(row_len, total)
+    tile = row_base.index_select(0, inst_row) + inst_rank
+    gid = row_gid.index_select(0, inst_row)
+    # stable: the instances of a tile stay in depth order (gid is the depth rank)
+    tile, perm = torch.sort(tile.int(), stable=True)
+    tile = tile.long()
+    gid = gid.index_select(0, perm)
 
     ntiles = tiles_x * tiles_y
     tcount = torch.bincount(tile, minlength=ntiles)
     nchunks = (tcount + CHUNK - 1) // CHUNK
     chunk_end = torch.cumsum(nchunks, 0)
     chunk_start = chunk_end - nchunks
-    nc = int(chunk_end[-1]) if ntiles else 0
+    nc = int(chunk_end[-1])
     tile_start = torch.cumsum(tcount, 0) - tcount
-    slot = chunk_start[tile] * CHUNK + torch.arange(total, device=device) - tile_start[tile]
+    slot = ((chunk_start * CHUNK - tile_start).index_select(0, tile)
+            + torch.arange(total, device=device))
     slot_gid = torch.full((nc * CHUNK,), m, dtype=torch.long, device=device)
-    slot_gid[slot] = gid
+    slot_gid.index_copy_(0, slot, gid)
     chunk_tile = torch.repeat_interleave(torch.arange(ntiles, device=device), nchunks,
                                          output_size=nc)
     origin = torch.stack([chunk_tile % tiles_x, chunk_tile // tiles_x], 1) * TILE
-    return _Layout(slot_gid, chunk_tile, chunk_start[chunk_tile], chunk_end[chunk_tile] - 1,
-                   origin, tiles_x, tiles_y)
+    return _Layout(slot_gid, chunk_tile, chunk_start.index_select(0, chunk_tile),
+                   chunk_end.index_select(0, chunk_tile) - 1, origin, tiles_x, tiles_y)
 
 
 def _split(layout: _Layout) -> list[_Layout]:
@@ -315,18 +330,22 @@ def _carry(total: Tensor, first: Tensor) -> Tensor:
     the tile's start."""
     acc = torch.cumsum(total.double(), 0)
     excl = acc - total
-    return excl - excl[first]
+    return excl - excl.index_select(0, first)
 
 
-def _transmittance(om: Tensor, layout: _Layout):
-    """``(T_excl, T_incl)`` ``[C, P, CHUNK]`` in front of and behind each slot, from
-    ``om = 1 - alpha``: a cumulative product within each chunk (at most CHUNK factors of
-    at least 0.01: no underflow) times the carry of the earlier chunks of the tile."""
-    incl = torch.cumprod(om, -1)
-    carry = torch.exp(_carry(torch.log(incl[:, :, -1]), layout.chunk_first)).to(om.dtype)
+def _weights(alpha: Tensor, layout: _Layout):
+    """``(w, t_incl)`` ``[C, P, CHUNK]``: compositing weights ``w_i = alpha_i T_i`` and the
+    transmittance ``T_i (1 - alpha_i)`` behind each slot, both 0 once the pixel has stopped.
+    ``T`` is a cumulative product within each chunk (at most CHUNK factors of at least
+    0.01: no underflow) times the carry of the tile's earlier chunks."""
+    incl = torch.cumprod(1.0 - alpha, -1)
+    carry = torch.exp(_carry(torch.log(incl[:, :, -1]), layout.chunk_first)).to(alpha.dtype)
     incl.mul_(carry[:, :, None])
-    excl = torch.cat([carry[:, :, None], incl[:, :, :-1]], -1)
-    return excl, incl
+    w = torch.empty_like(incl)  # w_i = T_{i-1} - T_i
+    torch.sub(carry, incl[:, :, 0], out=w[:, :, 0])
+    torch.sub(incl[:, :, :-1], incl[:, :, 1:], out=w[:, :, 1:])
+    keep = torch.ge(incl, T_MIN, out=torch.empty_like(incl))  # 1.0 / 0.0, no bool casts
+    return w.mul_(keep), incl.mul_(keep)
 
 
 def _forward_blocks(params: Tensor, layout: _Layout, save: bool):
@@ -335,14 +354,9 @@ def _forward_blocks(params: Tensor, layout: _Layout, save: bool):
     px, py = _offsets(layout, params.dtype)
     alpha, dx, dy = _alpha(sp, px, py)
     feats = _features(sp)
-    if not save:  # fewer buffers: w = T_excl - T_incl where the pixel has not stopped
-        excl, incl = _transmittance(alpha.neg_().add_(1.0), layout)
-        w = excl.sub_(incl).mul_(incl >= T_MIN)
-        return torch.bmm(w, feats), None
-    excl, incl = _transmittance(1.0 - alpha, layout)
-    trans = excl.mul_(incl >= T_MIN)  # 0 once the pixel has stopped
-    w = alpha * trans
-    return torch.bmm(w, feats), (sp, alpha, dx, dy, trans, w, feats)
+    w, t_incl = _weights(alpha, layout)
+    out = torch.bmm(w, feats)
+    return out, ((sp, alpha, dx, dy, t_incl, w, feats) if save else None)
 
 
 def _scatter_tiles(chunk_out: Tensor, layout: _Layout, width: int, height: int) -> Tensor:
@@ -379,20 +393,21 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_img):
-        sp, alpha, dx, dy, trans, w, feats = ctx.saved_tensors
+        sp, alpha, dx, dy, t_incl, w, feats = ctx.saved_tensors
         layout = ctx.layout
         g = _gather_tiles(grad_img.contiguous(), layout)  # [C, P, 5]
         h = torch.bmm(g, feats.transpose(1, 2))  # [C, P, CHUNK]: d loss / d w_i per pixel
         grad_f = torch.bmm(w.transpose(1, 2), g)  # [C, CHUNK, 5]
-        # d out / d alpha_i = T_i h_i - S_i / (1 - alpha_i), S_i = sum of h_j w_j over the
-        # slots j behind i in the same pixel (0 once the pixel has stopped, as T_i is).
+        # d out / d alpha_i = T_i h_i - S_i / (1 - alpha_i) = (T_incl_i h_i - S_i) / (1 - alpha_i)
+        # with S_i the sum of h_j w_j over the slots j behind i in the same pixel (0 once the
+        # pixel has stopped, as T_incl_i is).
         cs = torch.cumsum(h * w, -1)
         total = cs[:, :, -1]
         acc = torch.cumsum(total.double(), 0)
-        behind = (acc[layout.chunk_last] - acc).to(h.dtype)  # the later chunks of the tile
+        behind = (acc.index_select(0, layout.chunk_last) - acc).to(h.dtype)  # the later chunks of the tile
         tail = (total + behind)[:, :, None]  # before cs (which total views) changes
         suffix = cs.neg_().add_(tail)
-        grad_alpha = h.mul_(trans).sub_(suffix.div_(1.0 - alpha))
+        grad_alpha = h.mul_(t_incl).sub_(suffix).div_(1.0 - alpha)
         # through alpha = min(0.99, op G): nothing where clamped (or cut to 0)
         live = -torch.nn.functional.threshold(-alpha, -ALPHA_MAX, 0.0)
         gp = grad_alpha.mul_(live)  # d loss / d power = grad_alpha * alpha
