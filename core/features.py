@@ -92,6 +92,10 @@ class FeatureExtractor:
     bit. It runs in eval mode without gradients; build it once and reuse it
     (:meth:`shared` caches one per configuration).
 
+    Cost of Lite0 at 224 x 224 on the project's 2-core CPU: :meth:`pyramid` ~21 ms and
+    :meth:`global_descriptor` ~14 ms per image in batches of 1-2; per-image time grows
+    with larger batches on a CPU (2-3x at 8-16), so feed a CPU small batches.
+
     Example:
         >>> fx = FeatureExtractor()
         >>> [f.shape[1:] for f in fx.pyramid(torch.rand(2, 3, 224, 224))]
@@ -224,7 +228,7 @@ class FeatureExtractor:
     @torch.no_grad()
     def global_descriptor(self, x: Tensor, *, size: int | None = 224,
                           stage: int = DESCRIPTOR_STAGE, grid: int = DESCRIPTOR_GRID,
-                          batch_size: int = 32) -> Tensor:
+                          batch_size: int | None = None) -> Tensor:
         """An L2-normalised whole-image descriptor for ranking views by similarity.
 
         The output of ``stage`` (default 2: stride 8, 40 channels for Lite0) is
@@ -244,7 +248,9 @@ class FeatureExtractor:
             x: ``[B, 3, H, W]`` in [0, 1]; resized to ``size x size`` first (``None``: as is).
             stage: MBConv stage (0..6) whose output is pooled.
             grid: cells per side of the pooling grid.
-            batch_size: images per forward pass (bounds memory).
+            batch_size: images per forward pass; default 2 on CPU (per-image time grows
+                with the batch there: ~14 ms at 1-2, ~35-50 ms at 8-16, one core, cache
+                bound), 32 on CUDA.
 
         Returns:
             ``[B, D]`` float32 on ``self.device``, unit norm; cosine similarity is ``a @ b.T``.
@@ -253,6 +259,8 @@ class FeatureExtractor:
         if not 0 <= stage <= 6 or grid < 1:
             raise ValueError(f"need stage in 0..6 and grid >= 1, got {stage}, {grid}")
         block = (self.stage_ends[stage],)
+        if batch_size is None:
+            batch_size = 2 if self.device.type == "cpu" else 32
         out = []
         for chunk in x.split(batch_size):
             if size is not None and tuple(chunk.shape[-2:]) != (size, size):
