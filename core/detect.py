@@ -191,6 +191,18 @@ class Detector:
         timings["total"] = time.perf_counter() - t0 + decode_seconds
         return DetectionResult(score, norm, label, full_map, mask, pose, timings, rendered)
 
+    @torch.no_grad()
+    def detect_without_pose(self, image: Tensor) -> tuple[float, Tensor]:
+        """The no-pose baseline: (score, map ``[H, W]``) of the query against the most
+        similar training image by descriptor, without pose refinement or rendering."""
+        h, w = image.shape[-2:]
+        query = self._working_image(image)
+        sims = self.coarse.descriptors @ self.extractor.global_descriptor(query[None]).cpu()[0]
+        nearest = self.model.train_views[int(sims.argmax())].image.to(self.device)
+        amap = anomaly_map(query, nearest, self.extractor, size=self.config.score_size,
+                           blur_sigma=self.config.blur_sigma)
+        return float(amap.max()), resize_map(amap, (h, w)).cpu()
+
     def detect_bytes(self, data: bytes) -> DetectionResult:
         """Decode a PNG/JPEG (``ValueError`` when it cannot be decoded) and detect."""
         t0 = time.perf_counter()

@@ -71,22 +71,28 @@ def evaluate_pose(detector, items: list[TestItem],
 
 def evaluate_detection(detector, items: list[TestItem],
                        log: Callable[[str], None] | None = None,
-                       keep: Callable[[TestItem, object], None] | None = None) -> dict:
+                       keep: Callable[[TestItem, object], None] | None = None,
+                       baseline: bool = False) -> dict:
     """Detect every item; image AUROC, pixel AUROC, AUPRO, F1 at the calibrated threshold,
-    overall and per defect type (each type against the good images)."""
+    overall and per defect type (each type against the good images). ``baseline``: the
+    no-pose baseline instead (each query against its most similar training image)."""
     scores, labels, maps, masks, types, secs = [], [], [], [], [], []
     for k, it in enumerate(items):
         t0 = time.perf_counter()
-        res = detector.detect(it.image)
+        if baseline:
+            score, amap = detector.detect_without_pose(it.image)
+            verdict = ""
+        else:
+            res = detector.detect(it.image)
+            score, amap, verdict = res.score, res.anomaly_map, f" ({res.label})"
+            if keep:
+                keep(it, res)
         secs.append(time.perf_counter() - t0)
-        scores.append(res.score), labels.append(it.label), types.append(it.defect_type)
-        maps.append(res.anomaly_map.numpy()), masks.append(it.mask[0].numpy())
-        if keep:
-            keep(it, res)
+        scores.append(score), labels.append(it.label), types.append(it.defect_type)
+        maps.append(amap.numpy()), masks.append(it.mask[0].numpy())
         if log:
-            log(f"{k + 1}/{len(items)} {it.name}: score {res.score:.4g} ({res.label}), "
-                f"{secs[-1]:.2f} s")
-    thr = detector.effective_thresholds()[0] if detector.calibrated else None
+            log(f"{k + 1}/{len(items)} {it.name}: score {score:.4g}{verdict}, {secs[-1]:.2f} s")
+    thr = detector.effective_thresholds()[0] if detector.calibrated and not baseline else None
 
     def block(idx: list[int]) -> dict:
         s = [scores[i] for i in idx]

@@ -48,6 +48,10 @@ def build_model(views: list[View], config: TrainConfig | None = None, *,
         if should_stop is not None and should_stop():
             raise TrainingCancelled("cancelled before calibration")
         held = result.holdout_views or result.train_views
+        if progress is not None:
+            progress(TrainProgress(result.iterations, result.iterations, float("nan"),
+                                   result.holdout_psnr, len(cloud), result.seconds, 0.0,
+                                   stage="calibrate"))
         cal = calibrate(detector, held)
         cal["calibrated_on"] = "holdout" if result.holdout_views else "train (no views held out)"
     meta["build_seconds"] = round(time.perf_counter() - start, 2)

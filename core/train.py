@@ -96,6 +96,7 @@ class TrainProgress:
     gaussians: int
     elapsed_s: float
     eta_s: float
+    stage: str = "train"  # "train", then "calibrate" (core.pipeline)
 
     @property
     def fraction(self) -> float:

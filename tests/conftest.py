@@ -14,3 +14,39 @@ def lego_dir() -> Path:
     if not (LEGO / "transforms_train.json").exists():
         pytest.skip(f"shared lego data not found at {LEGO}")
     return LEGO
+
+
+TINY_SIZE = 40
+
+
+@pytest.fixture(scope="session")
+def tiny_class(tmp_path_factory) -> Path:
+    """A generated MAD-like class at 40 px: 105 training views, 2 test images per type."""
+    from core.synth import SynthConfig, generate_class
+
+    out = tmp_path_factory.mktemp("synth")
+    return generate_class(out, 0, seed=3, config=SynthConfig.cpu(
+        size=TINY_SIZE, train_views=105, test_per_type=2))
+
+
+def tiny_train_config(**overrides):
+    from core.densify import DensifyConfig
+    from core.train import TrainConfig
+
+    cfg = TrainConfig(iterations=400, size=TINY_SIZE, init_points=2500, hull_grid=48,
+                      eval_every=200, max_gaussians=8000,
+                      densify=DensifyConfig(start=100, stop=350, every=50, reset_every=10_000,
+                                            max_gaussians=8000))
+    return cfg.with_overrides(**overrides)
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_class, tmp_path_factory):
+    """The tiny class trained, indexed and calibrated (shared by the slower tests)."""
+    from core.datasets import load_train_views
+    from core.pipeline import build_model
+
+    model = build_model(load_train_views(tiny_class, TINY_SIZE), tiny_train_config())
+    directory = tmp_path_factory.mktemp("models") / "tiny"
+    model.save(directory)
+    return directory

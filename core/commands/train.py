@@ -24,6 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def progress_bar(p: TrainProgress) -> None:
+    if p.stage != "train":
+        sys.stderr.write(f"{p.stage}: running detection on the held-out views...\n")
+        return
     width = 30
     done = int(width * p.fraction)
     psnr = f"{p.holdout_psnr:5.2f} dB" if p.holdout_psnr is not None else "   -    "
