@@ -153,16 +153,15 @@ def _demo(http, args: argparse.Namespace, work: Path) -> int:
         job_id = r.json()["id"]
     print(f"POST /models -> {r.status_code}, job {job_id} ({r.headers.get('location')})")
 
-    last = ""
+    last = (None, -1.0)
     while True:
         job = http.get(f"/jobs/{job_id}").json()
         psnr = f", held-out PSNR {job['holdout_psnr']:.1f} dB" if job["holdout_psnr"] else ""
         eta = f", ETA {job['eta_s']:.0f} s" if job.get("eta_s") and job["status"] == "running" else ""
-        line = (f"  job {job['status']}: {job['stage']} {100 * job['progress']:.0f}% "
-                f"(iteration {job['iteration']}/{job['iterations']}{psnr}{eta})")
-        if line != last:
-            print(line, flush=True)
-            last = line
+        if job["stage"] != last[0] or job["progress"] >= last[1] + 0.1:
+            print(f"  job {job['status']}: {job['stage']} {100 * job['progress']:.0f}% "
+                  f"(iteration {job['iteration']}/{job['iterations']}{psnr}{eta})", flush=True)
+            last = (job["stage"], job["progress"])
         if job["status"] not in ("pending", "running"):
             break
         if time.monotonic() - t0 > args.timeout:
@@ -201,7 +200,8 @@ def _demo(http, args: argparse.Namespace, work: Path) -> int:
               f"{_fmt(d['pose']['quaternion_wxyz'])}; error {math.degrees(rot):.1f} deg, "
               f"{trans:.3f} units")
         print("  time: " + ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in d["timings"].items()))
-    print(f"\ndone in {time.monotonic() - t0:.0f} s; see {http.base_url}docs for the API")
+    print(f"\ndone in {time.monotonic() - t0:.0f} s; the API is described at "
+          f"{str(http.base_url).rstrip('/')}/docs")
     return 0
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import math
 import multiprocessing as mp
 import shutil
 import threading
@@ -34,6 +35,17 @@ from .settings import Settings
 from .storage import utc_now, write_json_atomic
 
 log = logging.getLogger("splatpose.jobs")
+
+
+def _finite(v, digits: int | None = None) -> Optional[float]:
+    """A finite float (rounded), else ``None`` (JSON has no NaN)."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    if not math.isfinite(f):
+        return None
+    return round(f, digits) if digits is not None else f
 
 
 def new_id() -> str:
@@ -373,10 +385,10 @@ class JobManager:
             rec.iterations = int(msg["iterations"])
             frac = rec.iteration / max(rec.iterations, 1)
             rec.progress = round(min(0.9, 0.02 + 0.88 * frac), 4)
-            rec.holdout_psnr = msg.get("holdout_psnr")
+            rec.holdout_psnr = _finite(msg.get("holdout_psnr"))
             rec.gaussians = msg.get("gaussians")
-            rec.elapsed_s = round(float(msg.get("elapsed_s") or 0.0), 2)
-            rec.eta_s = round(float(msg.get("eta_s") or 0.0), 1)
+            rec.elapsed_s = _finite(msg.get("elapsed_s"), 2)
+            rec.eta_s = _finite(msg.get("eta_s"), 1)
             self._mark(jid)
         elif kind == "done":
             run.done = msg
@@ -415,8 +427,8 @@ class JobManager:
                 self._set_final(rec, "failed", f"the trained model could not be loaded: {exc}")
                 return
             summary = done.get("summary") or {}
-            if summary.get("holdout_psnr") is not None:
-                rec.holdout_psnr = summary["holdout_psnr"]
+            if _finite(summary.get("holdout_psnr")) is not None:
+                rec.holdout_psnr = _finite(summary["holdout_psnr"])
             if summary.get("gaussians") is not None:
                 rec.gaussians = summary["gaussians"]
             rec.iteration = rec.iterations

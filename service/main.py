@@ -80,6 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.detect_slots = asyncio.Semaphore(settings.detect_concurrency)
+        app.state.staging_slots = asyncio.Semaphore(2)
         n = await asyncio.to_thread(registry.scan)
         await asyncio.to_thread(manager.start)
         log.info("model store %s: %d models; job store %s", settings.model_dir, n,

@@ -225,6 +225,7 @@ class ModelRegistry:
         cleared = any(v is None for v in changes.values())
         module, _ = detect_module()
         with entry.detect_lock, entry.load_lock:
+            self._check_registered(entry)
             if module is not None and not entry.error:
                 det = entry.detector
                 if cleared or det is None:  # fresh from calibration, then the overrides
@@ -239,11 +240,20 @@ class ModelRegistry:
                 entry.detector = det
             meta = dict(entry.metadata)
             meta["overrides"] = overrides
-            write_json_atomic(entry.path / "model.json", meta)
+            self._check_registered(entry)
+            try:  # never re-create the folder of a model deleted meanwhile
+                write_json_atomic(entry.path / "model.json", meta, create_parent=False)
+            except FileNotFoundError:
+                raise not_found("model", entry.id) from None
             entry.metadata = meta
             model = getattr(entry.detector, "model", None)
             if model is not None and isinstance(getattr(model, "metadata", None), dict):
                 model.metadata["overrides"] = dict(overrides)
+
+    def _check_registered(self, entry: ModelEntry) -> None:
+        with self._lock:
+            if self._entries.get(entry.id) is not entry:
+                raise not_found("model", entry.id)
 
     def _load(self, entry: ModelEntry, module):
         try:

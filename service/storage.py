@@ -9,10 +9,12 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` so that a crash leaves the old file or the new one."""
+def write_json_atomic(path: Path, obj, create_parent: bool = True) -> None:
+    """Write ``obj`` as JSON to ``path`` so that a crash leaves the old file or the new one
+    (``FileNotFoundError`` when the folder is missing and ``create_parent`` is off)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if create_parent:
+        path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:

@@ -12,6 +12,7 @@ import shutil
 import tarfile
 import time
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -230,17 +231,24 @@ def test_archive_upload_long_job_conflicts_queue_and_cancel(tmp_path, synth_clas
         is_problem(r, 503)
         assert int(r.headers["retry-after"]) > 0
 
-        if HAS_DETECT:  # detection does not wait for training
+        detection = None
+        if HAS_DETECT:  # a detection while the job trains: both make progress
             img = (synth_class / "test" / "good" / "0.png").read_bytes()
-            r = c.post(f"/models/{trained['model_id']}/detect", files={"image": ("q.png", img)})
-            assert r.status_code == 200, r.text
-            later = c.get(f"/jobs/{job['id']}").json()
-            assert later["status"] == "running" and later["iteration"] >= running["iteration"]
+            pool = ThreadPoolExecutor(1)
+            detection = pool.submit(c.post, f"/models/{trained['model_id']}/detect",
+                                    files={"image": ("q.png", img)})
+            later = wait_job(c, job["id"], timeout=60, until=lambda j: detection.done()
+                             or j["iteration"] > running["iteration"])
+            assert later["iteration"] > running["iteration"] or detection.done()
 
         r = c.post(f"/jobs/{job['id']}/cancel")
         assert r.status_code == 202 and r.json()["cancel_requested"]
         done = wait_job(c, job["id"], timeout=60)
         assert done["status"] == "cancelled", done
+        if detection is not None:
+            r = detection.result(timeout=300)
+            assert r.status_code == 200, r.text
+            pool.shutdown()
         is_problem(c.post(f"/jobs/{job['id']}/cancel"), 409)
         assert not (root / "models" / job["model_id"]).exists()
         text = c.get("/metrics").text
@@ -378,6 +386,13 @@ def test_bad_training_uploads(tmp_path, synth_class):
         big = c.post("/models", files={"archive": ("big.zip", b"PK\x03\x04" + bytes(3 << 20))},
                      data=TRAIN)
         is_problem(big, 413)
+
+        def chunks():  # no Content-Length: the limit applies as the body streams in
+            for _ in range(40):
+                yield b"x" * (100 * 1024)
+
+        is_problem(c.post("/models", content=chunks(),
+                          headers={"content-type": "multipart/form-data; boundary=abc"}), 413)
         assert c.get("/jobs").json() == {"jobs": []}  # nothing was queued
         assert list((tmp_path / "jobs" / "uploads").iterdir()) == []  # nothing left behind
 

@@ -14,7 +14,7 @@ from starlette.datastructures import UploadFile
 
 from ...errors import Problem, bad_input, responses
 from ...jobs import new_id
-from ...registry import ModelEntry, ModelRegistry
+from ...registry import ModelEntry, ModelRegistry, _num
 from ...schemas import (PRODUCT_PATTERN, Job, Model, ModelList, ModelPatch, Thresholds,
                         TrainingOptions)
 from ...uploads import extract_archive, parse_transforms, stage_images, validate_views
@@ -70,8 +70,8 @@ def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
     return Model(id=entry.id, product=entry.product, version=entry.version,
                  created=meta.get("created"), status="error" if entry.error else "ready",
                  loaded=entry.detector is not None, error=entry.error or entry.load_error,
-                 gaussians=t.get("gaussians"), training_psnr=t.get("holdout_psnr"),
-                 training_ssim=t.get("holdout_ssim"), training_seconds=t.get("seconds"),
+                 gaussians=t.get("gaussians"), training_psnr=_num(t.get("holdout_psnr")),
+                 training_ssim=_num(t.get("holdout_ssim")), training_seconds=_num(t.get("seconds")),
                  iterations=t.get("iterations"), views=views, size=cfg.get("size"),
                  thresholds=Thresholds(**registry.thresholds(entry)),
                  job_id=meta.get("job_id"))
@@ -93,7 +93,9 @@ async def create_model(request: Request, response: Response, settings: SettingsD
     require_multipart(request)
     form = await read_form(request, max_files=settings.max_files + 2)
     try:
-        rec = await _create(form, settings, jobs)
+        # unpacking and validating uploads is CPU and disk work: two at a time
+        async with request.app.state.staging_slots:
+            rec = await _create(form, settings, jobs)
     finally:
         await form.close()
     response.headers["Location"] = f"/jobs/{rec.id}"
