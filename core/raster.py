@@ -39,6 +39,7 @@ Example::
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -108,8 +109,7 @@ def render(
 
 # --- projection --------------------------------------------------------------------------
 def _quat_to_rotmat(q: Tensor) -> Tensor:
-    """Rotation matrices ``[N, 3, 3]`` of wxyz quaternions ``[N, 4]`` (normalised here)."""
-    q = q / q.norm(dim=-1, keepdim=True)
+    """Rotation matrices ``[N, 3, 3]`` of unit wxyz quaternions ``[N, 4]``."""
     w, x, y, z = q.unbind(-1)
     return torch.stack([
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
@@ -122,52 +122,177 @@ def _quat_to_rotmat(q: Tensor) -> Tensor:
 class _Projected:
     means2d: Tensor  # [N, 2] pixels
     conics: Tensor  # [N, 3] (A, B, C) of the inverse 2D covariance [[A, B], [B, C]]
-    cov_diag: Tensor  # [N, 2] diagonal of the 2D covariance (detached)
+    cov_diag: Tensor  # [N, 2] diagonal of the 2D covariance (no grad)
     depths: Tensor  # [N] camera-space z
     radii: Tensor  # [N] int64, 0 when culled
 
 
 def _project(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> _Projected:
+    """EWA projection of every Gaussian (see the module docstring), differentiable with
+    respect to the means, log-scales, quaternions and ``viewmat``."""
+    intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
+            int(camera.width), int(camera.height))
+    means2d, conics, depths, cov_diag, radii = _ProjectFn.apply(
+        cloud.means, cloud.log_scales, cloud.quats, viewmat, intr)
+    return _Projected(means2d, conics, cov_diag, depths, radii)
+
+
+def _project_forward(means, log_scales, quats, viewmat, intr):
+    fx, fy, cx, cy, width, height = intr
     rot_w, trans_w = viewmat[:3, :3], viewmat[:3, 3]
-    p = cloud.means @ rot_w.T + trans_w  # [N, 3]
+    p = means @ rot_w.T + trans_w  # [N, 3]
     x, y, z = p.unbind(-1)
     in_front = z > NEAR_PLANE
     zs = torch.where(in_front, z, torch.ones_like(z))  # safe for the culled ones
-    inv_z = 1.0 / zs
-    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
-    u = fx * x * inv_z + cx
-    v = fy * y * inv_z + cy
-
+    iz = 1.0 / zs
+    u = fx * x * iz + cx
+    v = fy * y * iz + cy
     # Jacobian of the projection with x/z, y/z clamped (3DGS: 1.3 x tan(fov/2)); the
     # limits follow gsplat's form, which equals 3DGS's for a centred principal point.
-    lim_x = (FOV_CLAMP - 1) * 0.5 * camera.width / fx
-    lim_y = (FOV_CLAMP - 1) * 0.5 * camera.height / fy
-    tx = (x * inv_z).clamp(-(cx / fx) - lim_x, (camera.width - cx) / fx + lim_x)
-    ty = (y * inv_z).clamp(-(cy / fy) - lim_y, (camera.height - cy) / fy + lim_y)
-    zero = torch.zeros_like(zs)
-    jac = torch.stack([fx * inv_z, zero, -fx * tx * inv_z,
-                       zero, fy * inv_z, -fy * ty * inv_z], -1).reshape(-1, 2, 3)
-    # J W R_q S: the 2D covariance is its Gram matrix.
-    m = (jac @ rot_w) @ (_quat_to_rotmat(cloud.quats) * cloud.log_scales.exp()[:, None, :])
-    r0, r1 = m[:, 0], m[:, 1]  # [N, 3]
-    a = (r0 * r0).sum(-1) + EPS2D
-    b = (r0 * r1).sum(-1)
-    c = (r1 * r1).sum(-1) + EPS2D
+    lim_x = (FOV_CLAMP - 1) * 0.5 * width / fx
+    lim_y = (FOV_CLAMP - 1) * 0.5 * height / fy
+    xz, yz = x * iz, y * iz
+    lo_x, hi_x = -(cx / fx) - lim_x, (width - cx) / fx + lim_x
+    lo_y, hi_y = -(cy / fy) - lim_y, (height - cy) / fy + lim_y
+    tx, ty = xz.clamp(lo_x, hi_x), yz.clamp(lo_y, hi_y)
+    # J W (W: the view rotation), row by row [N, 2, 3]
+    fz, gz = fx * iz, fy * iz
+    jw = torch.stack([fz[:, None] * rot_w[0] - (fz * tx)[:, None] * rot_w[2],
+                      gz[:, None] * rot_w[1] - (gz * ty)[:, None] * rot_w[2]], 1)
+    scales = log_scales.exp()
+    qn = quats.norm(dim=-1, keepdim=True)
+    qh = quats / qn
+    rq = _quat_to_rotmat(qh)
+    rs = rq * scales[:, None, :]  # R_q S [N, 3, 3]
+    # T = J W R_q S, whose Gram matrix (+ the low-pass) is the 2D covariance
+    t = torch.bmm(jw, rs)  # [N, 2, 3]
+    cov = torch.bmm(t, t.transpose(1, 2)).reshape(-1, 4)  # [N, 4]: a, b, b, c
+    a, b, c = cov[:, 0] + EPS2D, cov[:, 1], cov[:, 3] + EPS2D
     det = a * c - b * b
     ok = in_front & (det > 0)
-    det_s = torch.where(ok, det, torch.ones_like(det))
-    conics = torch.stack([c / det_s, -b / det_s, a / det_s], -1)
+    inv_det = torch.where(ok, 1.0 / torch.where(ok, det, torch.ones_like(det)),
+                          torch.zeros_like(det))  # conic 0 (and no gradient) when culled
+    conics = torch.stack([c * inv_det, -b * inv_det, a * inv_det], -1)
+    mid = 0.5 * (a + c)
+    lam = mid + (mid * mid - det).clamp_min(0.1).sqrt()
+    radii = torch.ceil(3.0 * lam.sqrt())
+    on_screen = (u + radii > 0) & (u - radii < width) & (v + radii > 0) & (v - radii < height)
+    radii = torch.where(ok & on_screen, radii, torch.zeros_like(radii)).long()
+    means2d = torch.stack([u, v], -1)
+    saved = (means, viewmat, p, iz, xz, yz, in_front, ok, jw, scales, qn, qh, rq, rs, t, conics)
+    return means2d, conics, z, torch.stack([a, c], -1), radii, saved
 
-    with torch.no_grad():
-        mid = 0.5 * (a + c)
-        lam = mid + (mid * mid - det).clamp_min(0.1).sqrt()
-        radii = torch.ceil(3.0 * lam.sqrt())
-        ud, vd = u.detach(), v.detach()
-        on_screen = ((ud + radii > 0) & (ud - radii < camera.width)
-                     & (vd + radii > 0) & (vd - radii < camera.height))
-        radii = torch.where(ok & on_screen, radii, torch.zeros_like(radii)).long()
-    return _Projected(torch.stack([u, v], -1), conics,
-                      torch.stack([a, c], -1).detach(), z, radii)
+
+class _ProjectFn(torch.autograd.Function):
+    """The projection with a hand-written backward (autograd over its ~60 small ops costs
+    more than the compositing on small images)."""
+
+    @staticmethod
+    def forward(ctx, means, log_scales, quats, viewmat, intr):
+        means2d, conics, z, cov_diag, radii, saved = _project_forward(
+            means, log_scales, quats, viewmat, intr)
+        ctx.intr = intr
+        ctx.save_for_backward(*saved)
+        ctx.mark_non_differentiable(cov_diag, radii)
+        return means2d, conics, z, cov_diag, radii
+
+    @staticmethod
+    def backward(ctx, g_m2d, g_con, g_z, _g_cov, _g_radii):
+        fx, fy, cx, cy, width, height = ctx.intr
+        (means, viewmat, p, iz, xz, yz, in_front, ok, jw, scales, qn, qh, rq, rs, t,
+         conics) = ctx.saved_tensors
+        rot_w = viewmat[:3, :3]
+        x = p[:, 0]
+        y = p[:, 1]
+        # conic = cov^-1: d cov = -Q dQ Q (B appears once in conic, b twice in cov)
+        okf = ok.to(p.dtype)
+        ga_, gb_, gc_ = (g_con * okf[:, None]).unbind(-1)
+        qa, qb, qc = conics.unbind(-1)
+        gq01 = 0.5 * gb_
+        # (Q G Q) for symmetric Q = [[qa, qb], [qb, qc]], G = [[ga_, gq01], [gq01, gc_]]
+        m00 = qa * ga_ + qb * gq01
+        m01 = qa * gq01 + qb * gc_
+        m10 = qb * ga_ + qc * gq01
+        m11 = qb * gq01 + qc * gc_
+        g_a = -(m00 * qa + m01 * qb)
+        g_c = -(m10 * qb + m11 * qc)
+        g_b = -2.0 * (m00 * qb + m01 * qc)
+        # cov = T T^T: dT = 2 sym(Gc) T
+        g_t0 = 2.0 * g_a[:, None] * t[:, 0] + g_b[:, None] * t[:, 1]
+        g_t1 = g_b[:, None] * t[:, 0] + 2.0 * g_c[:, None] * t[:, 1]
+        g_t = torch.stack([g_t0, g_t1], 1)  # [N, 2, 3]
+        # T = JW RS
+        g_jw = torch.bmm(g_t, rs.transpose(1, 2))  # [N, 2, 3]
+        g_rs = torch.bmm(jw.transpose(1, 2), g_t)  # [N, 3, 3]
+        g_scale = (g_rs * rq).sum(1)  # [N, 3]
+        g_log_scales = g_scale * scales
+        g_rq = g_rs * scales[:, None, :]
+        g_quats = _quat_rotmat_backward(qh, qn, g_rq)
+        # JW rows: row0 = fz W0 - fz tx W2, row1 = gz W1 - gz ty W2
+        tx = xz.clamp(-(cx / fx) - (FOV_CLAMP - 1) * 0.5 * width / fx,
+                      (width - cx) / fx + (FOV_CLAMP - 1) * 0.5 * width / fx)
+        ty = yz.clamp(-(cy / fy) - (FOV_CLAMP - 1) * 0.5 * height / fy,
+                      (height - cy) / fy + (FOV_CLAMP - 1) * 0.5 * height / fy)
+        d0 = g_jw[:, 0] @ rot_w[0]  # d/d(fz) of row 0's W0 term   [N]
+        d02 = g_jw[:, 0] @ rot_w[2]
+        d1 = g_jw[:, 1] @ rot_w[1]
+        d12 = g_jw[:, 1] @ rot_w[2]
+        fz, gz = fx * iz, fy * iz
+        g_iz = fx * (d0 - tx * d02) + fy * (d1 - ty * d12)
+        g_tx = -fz * d02
+        g_ty = -gz * d12
+        g_xz = g_tx * ((xz == tx).to(p.dtype))
+        g_yz = g_ty * ((yz == ty).to(p.dtype))
+        # u = fx x iz + cx, v = fy y iz + cy, and x/z, y/z
+        gu, gv = g_m2d.unbind(-1)
+        g_x = (fx * gu + g_xz) * iz
+        g_y = (fy * gv + g_yz) * iz
+        g_iz = g_iz + (fx * gu + g_xz) * x + (fy * gv + g_yz) * y
+        g_zz = g_z - g_iz * iz * iz * in_front.to(p.dtype)
+        g_p = torch.stack([g_x, g_y, g_zz], -1)  # [N, 3]
+        g_means = g_p @ rot_w
+        g_view = None
+        if ctx.needs_input_grad[3]:
+            g_rot = g_p.T @ means  # [3, 3] from p = W m + t
+            # from JW = J W: row0 of J = (fz, 0, -fz tx), row1 = (0, gz, -gz ty)
+            j0 = torch.stack([fz, torch.zeros_like(fz), -fz * tx], -1)
+            j1 = torch.stack([torch.zeros_like(gz), gz, -gz * ty], -1)
+            g_rot = g_rot + j0.T @ g_jw[:, 0] + j1.T @ g_jw[:, 1]
+            g_view = torch.zeros_like(viewmat)
+            g_view[:3, :3] = g_rot
+            g_view[:3, 3] = g_p.sum(0)
+        return g_means, g_log_scales, g_quats, g_view, None
+
+
+@functools.lru_cache(maxsize=8)
+def _quat_forms(dtype, device) -> Tensor:
+    """``D [9, 4, 4]``: symmetric matrices with ``R_ij = q^T D_ij q`` for a unit wxyz ``q``
+    (the homogeneous form of :func:`_quat_to_rotmat`)."""
+    d = torch.zeros(9, 4, 4, dtype=dtype, device=device)
+    w, x, y, z = range(4)
+
+    def sq(ij, *cs):  # diagonal terms: coefficient of w^2, x^2, y^2, z^2
+        for k, c in enumerate(cs):
+            d[ij, k, k] = c
+
+    def cross(ij, a, b, c):  # the term 2 c q_a q_b
+        d[ij, a, b] = d[ij, b, a] = c
+
+    sq(0, 1, 1, -1, -1); cross(1, x, y, 1); cross(1, w, z, -1); cross(2, x, z, 1)
+    cross(2, w, y, 1); cross(3, x, y, 1); cross(3, w, z, 1); sq(4, 1, -1, 1, -1)
+    cross(5, y, z, 1); cross(5, w, x, -1); cross(6, x, z, 1); cross(6, w, y, -1)
+    cross(7, y, z, 1); cross(7, w, x, 1); sq(8, 1, -1, -1, 1)
+    return d
+
+
+def _quat_rotmat_backward(qh: Tensor, qn: Tensor, g_r: Tensor) -> Tensor:
+    """d loss / d q ``[N, 4]`` of ``R(q / |q|)`` (``qh = q / |q|``, ``qn = |q|`` [N, 1]),
+    given d loss / d R ``[N, 3, 3]``: ``d R_ij / d qh = 2 D_ij qh``, then the projection
+    onto the tangent of the unit sphere."""
+    forms = _quat_forms(qh.dtype, qh.device).reshape(9, 16)
+    m = (g_r.reshape(-1, 9) @ forms).reshape(-1, 4, 4)
+    g_qh = 2.0 * torch.bmm(m, qh[:, :, None])[:, :, 0]
+    return (g_qh - qh * (qh * g_qh).sum(-1, keepdim=True)) / qn
 
 
 # --- tiles -------------------------------------------------------------------------------
@@ -198,7 +323,7 @@ def _extents(proj: _Projected, opac: Tensor, order: Tensor, width: int, height: 
 class _Layout:
     """Where each Gaussian goes in the dense compositing blocks (all int64, no grad)."""
 
-    slot_gid: Tensor  # [C * CHUNK] Gaussian (row of params) in each slot; M for padding
+    slot_gid: Tensor  # [C * CHUNK] Gaussian (row of params) in each slot; N for padding
     chunk_tile: Tensor  # [C] tile of each chunk
     chunk_first: Tensor  # [C] first chunk of the same tile
     chunk_last: Tensor  # [C] last chunk of the same tile
@@ -217,8 +342,9 @@ def _expand(counts: Tensor, total: int):
     return owner, torch.arange(total, device=device) - start
 
 
-def _layout(x0, x1, y0, y1, width: int, height: int) -> _Layout:
-    """The instance lists of the boxes ``[x0, x1] x [y0, y1]`` (Gaussians in depth order)."""
+def _layout(x0, x1, y0, y1, order: Tensor, n: int, width: int, height: int) -> _Layout:
+    """The instance lists of the boxes ``[x0, x1] x [y0, y1]`` of the Gaussians ``order``
+    (indices into the ``n`` Gaussians, in depth order)."""
     device = x0.device
     m = x0.shape[0]
     tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
@@ -249,8 +375,8 @@ def _layout(x0, x1, y0, y1, width: int, height: int) -> _Layout:
     tile_start = torch.cumsum(tcount, 0) - tcount
     slot = ((chunk_start * CHUNK - tile_start).index_select(0, tile)
             + torch.arange(total, device=device))
-    slot_gid = torch.full((nc * CHUNK,), m, dtype=torch.long, device=device)
-    slot_gid.index_copy_(0, slot, gid)
+    slot_gid = torch.full((nc * CHUNK,), n, dtype=torch.long, device=device)
+    slot_gid.index_copy_(0, slot, order.index_select(0, gid))
     chunk_tile = torch.repeat_interleave(torch.arange(ntiles, device=device), nchunks,
                                          output_size=nc)
     origin = torch.stack([chunk_tile % tiles_x, chunk_tile // tiles_x], 1) * TILE
@@ -278,8 +404,8 @@ def _split(layout: _Layout) -> list[_Layout]:
     return pieces
 
 
-# Per-Gaussian parameters the compositing reads, one row per visible Gaussian in depth
-# order: u, v, conic A, B, C, opacity, r, g, b, z.
+# Per-Gaussian parameters the compositing reads, one row per Gaussian: u, v, conic A, B, C,
+# opacity, r, g, b, z.
 _NPARAM = 10
 
 
@@ -292,7 +418,7 @@ def _offsets(layout: _Layout, dtype):
 
 def _slots(params: Tensor, layout: _Layout) -> Tensor:
     """Per-slot parameters ``[_NPARAM, C, CHUNK]`` (zeros in the padding)."""
-    padded = torch.cat([params.T, params.new_zeros(_NPARAM, 1)], 1)  # [10, M + 1]
+    padded = torch.cat([params.T, params.new_zeros(_NPARAM, 1)], 1)  # [10, N + 1]
     return padded.index_select(1, layout.slot_gid).reshape(_NPARAM, -1, CHUNK)
 
 
@@ -333,19 +459,25 @@ def _carry(total: Tensor, first: Tensor) -> Tensor:
     return excl - excl.index_select(0, first)
 
 
-def _weights(alpha: Tensor, layout: _Layout):
-    """``(w, t_incl)`` ``[C, P, CHUNK]``: compositing weights ``w_i = alpha_i T_i`` and the
-    transmittance ``T_i (1 - alpha_i)`` behind each slot, both 0 once the pixel has stopped.
-    ``T`` is a cumulative product within each chunk (at most CHUNK factors of at least
-    0.01: no underflow) times the carry of the tile's earlier chunks."""
-    incl = torch.cumprod(1.0 - alpha, -1)
+def _weights(alpha: Tensor, layout: _Layout, save: bool):
+    """Compositing weights ``w_i = alpha_i T_i`` ``[C, P, CHUNK]`` (0 once the pixel has
+    stopped) and, when ``save``, what backward needs: the transmittance behind each slot
+    ``T_i (1 - alpha_i)`` (0 once stopped) and ``alpha / (1 - alpha)`` (0 where alpha is
+    clamped at ALPHA_MAX or cut to 0: no gradient flows there). ``T`` is a cumulative
+    product within each chunk (at most CHUNK factors of at least 0.01: no underflow)
+    times the carry of the tile's earlier chunks."""
+    om = 1.0 - alpha
+    incl = torch.cumprod(om, -1)
     carry = torch.exp(_carry(torch.log(incl[:, :, -1]), layout.chunk_first)).to(alpha.dtype)
     incl.mul_(carry[:, :, None])
-    w = torch.empty_like(incl)  # w_i = T_{i-1} - T_i
-    torch.sub(carry, incl[:, :, 0], out=w[:, :, 0])
-    torch.sub(incl[:, :, :-1], incl[:, :, 1:], out=w[:, :, 1:])
     keep = torch.ge(incl, T_MIN, out=torch.empty_like(incl))  # 1.0 / 0.0, no bool casts
-    return w.mul_(keep), incl.mul_(keep)
+    t_incl = incl.mul_(keep)
+    if not save:
+        return alpha.div_(om).mul_(t_incl), None
+    ratio = alpha / om
+    w = ratio * t_incl
+    live = torch.lt(alpha, ALPHA_MAX, out=keep)
+    return w, (t_incl, ratio.mul_(live))
 
 
 def _forward_blocks(params: Tensor, layout: _Layout, save: bool):
@@ -354,9 +486,9 @@ def _forward_blocks(params: Tensor, layout: _Layout, save: bool):
     px, py = _offsets(layout, params.dtype)
     alpha, dx, dy = _alpha(sp, px, py)
     feats = _features(sp)
-    w, t_incl = _weights(alpha, layout)
+    w, extra = _weights(alpha, layout, save)
     out = torch.bmm(w, feats)
-    return out, ((sp, alpha, dx, dy, t_incl, w, feats) if save else None)
+    return out, ((sp, dx, dy, w, feats) + extra if save else None)
 
 
 def _scatter_tiles(chunk_out: Tensor, layout: _Layout, width: int, height: int) -> Tensor:
@@ -393,7 +525,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_img):
-        sp, alpha, dx, dy, t_incl, w, feats = ctx.saved_tensors
+        sp, dx, dy, w, feats, t_incl, live_ratio = ctx.saved_tensors
         layout = ctx.layout
         g = _gather_tiles(grad_img.contiguous(), layout)  # [C, P, 5]
         h = torch.bmm(g, feats.transpose(1, 2))  # [C, P, CHUNK]: d loss / d w_i per pixel
@@ -407,10 +539,8 @@ class _Composite(torch.autograd.Function):
         behind = (acc.index_select(0, layout.chunk_last) - acc).to(h.dtype)  # the later chunks of the tile
         tail = (total + behind)[:, :, None]  # before cs (which total views) changes
         suffix = cs.neg_().add_(tail)
-        grad_alpha = h.mul_(t_incl).sub_(suffix).div_(1.0 - alpha)
-        # through alpha = min(0.99, op G): nothing where clamped (or cut to 0)
-        live = -torch.nn.functional.threshold(-alpha, -ALPHA_MAX, 0.0)
-        gp = grad_alpha.mul_(live)  # d loss / d power = grad_alpha * alpha
+        # d loss / d power = d loss / d alpha * alpha (nothing where alpha is clamped or cut)
+        gp = h.mul_(t_incl).sub_(suffix).mul_(live_ratio)
         op = sp[5]
         grad_op = gp.sum(1) / torch.where(op > 0, op, torch.ones_like(op))  # [C, CHUNK]
         gp = gp.view(-1, TILE, TILE, CHUNK)
@@ -444,10 +574,11 @@ def _render_torch(cloud: GaussianCloud, camera: Camera, background: Tensor,
         visible = torch.nonzero(proj.radii > 0)[:, 0]
         visible = visible[opac.detach()[visible] >= ALPHA_MIN]
         order = visible[torch.argsort(proj.depths.detach()[visible], stable=True)]
-        layout = _layout(*_extents(proj, opac.detach(), order, width, height), width, height)
+        layout = _layout(*_extents(proj, opac.detach(), order, width, height), order,
+                         len(cloud), width, height)
 
-    params = torch.cat([means2d[order], proj.conics[order], opac[order, None],
-                        cloud.rgb[order], proj.depths[order, None]], 1)  # [M, 10]
+    params = torch.cat([means2d, proj.conics, opac[:, None], cloud.rgb,
+                        proj.depths[:, None]], 1)  # [N, 10]
     grad = torch.is_grad_enabled() and params.requires_grad
     out = None
     for piece in _split(layout):

@@ -145,6 +145,24 @@ def test_gradcheck_float64_parameters_and_pose(monkeypatch, tile, chunk):
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
+def test_projection_gradcheck_with_clamped_and_culled_gaussians():
+    cam = _camera(12, 10)
+    cloud = _random_cloud(8, seed=3, dtype=torch.float64, spread=0.8, scale=0.12)
+    cloud.means[0, 0] = 3.0  # far outside the field of view: x/z clamped in the Jacobian
+    cloud.means[1, 2] = -4.5  # behind the camera
+    intr = (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
+    w2c = cam.world_to_cam.double()
+
+    def f(means, log_scales, quats, xi):
+        out = raster._ProjectFn.apply(means, log_scales, quats, w2c @ se3_exp(xi), intr)
+        return out[:3]  # means2d, conics, depths
+
+    inputs = [t.clone().requires_grad_() for t in (cloud.means, cloud.log_scales, cloud.quats)]
+    inputs.append(torch.tensor([0.01, -0.02, 0.015, 0.02, 0.01, -0.03], dtype=torch.float64,
+                               requires_grad=True))
+    assert torch.autograd.gradcheck(f, inputs)
+
+
 def test_viewmat_equals_transformed_cloud():
     cam = _camera(40, 30)
     cloud = _random_cloud(200, seed=2, spread=0.6)
