@@ -92,8 +92,14 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
-        errors = [{"field": _location(e.get("loc", ())), "message": e.get("msg", "")}
-                  for e in exc.errors()]
+        errors = []
+        for e in exc.errors():
+            if e.get("type") == "json_invalid":
+                why = (e.get("ctx") or {}).get("error", "")
+                errors.append({"field": "body", "message": f"not valid JSON ({why})"})
+            else:
+                errors.append({"field": _location(e.get("loc", ())),
+                               "message": e.get("msg", "")})
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors) or "invalid request"
         return problem_response(request, 422, detail, title="Invalid input",
                                 kind="invalid-input", extra={"errors": errors})

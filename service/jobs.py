@@ -131,6 +131,8 @@ class _Run:
     done_at: Optional[float] = None
     closed: bool = False
     terminated_at: Optional[float] = None
+    started_at: float = field(default_factory=time.monotonic)
+    timed_out: bool = False
 
 
 class Reservation:
@@ -218,7 +220,9 @@ class JobManager:
                         run.process.kill()
                         run.process.join(2)
                 self._drain(jid, run)
-                if run.done and run.done.get("status") == "succeeded":
+                status = (run.done or {}).get("status")
+                if status == "succeeded" or (status == "cancelled"
+                                             and self._records[jid].cancel_requested):
                     self._finish(jid, run)
                 else:
                     self._set_final(self._records[jid], "failed",
@@ -396,9 +400,15 @@ class JobManager:
 
     def _reap(self) -> None:
         now = time.monotonic()
+        limit = self.settings.job_timeout_s
         for jid, run in list(self._running.items()):
             p = run.process
             alive = p.is_alive()
+            if alive and limit and run.cancel_at is None and now - run.started_at > limit:
+                log.warning("job %s ran past %g s: stopping it", jid, limit)
+                run.flag.value = True
+                run.cancel_at = now
+                run.timed_out = True
             if alive and run.terminated_at is None and (
                     (run.cancel_at is not None and now - run.cancel_at > self.settings.cancel_grace_s)
                     or (run.done_at is not None and now - run.done_at > 10.0)):
@@ -419,20 +429,23 @@ class JobManager:
         rec = self._records[jid]
         done = run.done or {}
         status = done.get("status")
-        if status == "succeeded":
+        if run.timed_out and status != "succeeded":
+            self._set_final(rec, "failed", f"timed out: the job ran longer than "
+                                           f"{self.settings.job_timeout_s:g} s")
+        elif status == "succeeded":
             try:
                 self._on_model(rec.model_id)
             except Exception as exc:  # noqa: BLE001
                 log.exception("model %s of job %s did not load", rec.model_id, jid)
                 self._set_final(rec, "failed", f"the trained model could not be loaded: {exc}")
-                return
-            summary = done.get("summary") or {}
-            if _finite(summary.get("holdout_psnr")) is not None:
-                rec.holdout_psnr = _finite(summary["holdout_psnr"])
-            if summary.get("gaussians") is not None:
-                rec.gaussians = summary["gaussians"]
-            rec.iteration = rec.iterations
-            self._set_final(rec, "succeeded", None)
+            else:
+                summary = done.get("summary") or {}
+                if _finite(summary.get("holdout_psnr")) is not None:
+                    rec.holdout_psnr = _finite(summary["holdout_psnr"])
+                if summary.get("gaussians") is not None:
+                    rec.gaussians = summary["gaussians"]
+                rec.iteration = rec.iterations
+                self._set_final(rec, "succeeded", None)
         elif status == "cancelled" or (rec.cancel_requested and status != "failed"):
             self._set_final(rec, "cancelled", None)
         elif status == "failed":

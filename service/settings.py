@@ -49,6 +49,8 @@ class Settings(BaseSettings):
     cancel_grace_s: float = Field(15.0, gt=0,
                                   description="seconds a worker gets to honour a cancel "
                                               "before it is terminated")
+    job_timeout_s: float = Field(0.0, ge=0,
+                                 description="fail a training job that runs longer (0: never)")
     device: str = Field("cpu", description="torch device for training and detection")
     preload: bool = Field(True, description="load every model's detector at start-up")
     keep_uploads: bool = Field(False, description="keep staged training data after a job")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import importlib.util
 import io
 import json
 import shutil
@@ -26,7 +25,12 @@ from service.openapi import PATH as OPENAPI_PATH
 from service.settings import Settings
 
 TRAIN = {"size": "32", "iterations": "30", "max_gaussians": "1000"}
-HAS_DETECT = importlib.util.find_spec("core.detect") is not None
+try:
+    import core.detect  # noqa: F401
+
+    HAS_DETECT = True
+except ImportError:
+    HAS_DETECT = False
 needs_detect = pytest.mark.skipif(not HAS_DETECT, reason="core.detect is not written yet")
 
 
@@ -398,11 +402,11 @@ def test_bad_training_uploads(tmp_path, synth_class):
 
 
 def test_bad_archives(tmp_path, synth_class):
-    def post(c, data: bytes, name="data.zip"):
+    def post(c, data: bytes, name="data.zip", **extra):
         return c.post("/models", files={"archive": (name, data, "application/octet-stream")},
-                      data=TRAIN)
+                      data={**TRAIN, **extra})
 
-    with client(tmp_path) as c:
+    with client(tmp_path, job_timeout_s=4.0) as c:
         is_problem(post(c, b"just some text, not an archive"), 415)
         good = zip_bytes(synth_class)
         is_problem(post(c, good[: len(good) // 3]), 422)  # truncated zip
@@ -438,6 +442,11 @@ def test_bad_archives(tmp_path, synth_class):
             manager._running[job["id"]].process.kill()
         done = wait_job(c, job["id"], timeout=30)
         assert done["status"] == "failed" and "exited unexpectedly" in done["error"], done
+        # a job that runs past the time limit is stopped and fails
+        r = post(c, buf.getvalue(), "cls.tar.gz", iterations="100000")
+        assert r.status_code == 202, r.text
+        done = wait_job(c, r.json()["id"], timeout=60)
+        assert done["status"] == "failed" and "timed out" in done["error"], done
 
 
 # --- detection ----------------------------------------------------------------------------

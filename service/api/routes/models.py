@@ -68,7 +68,9 @@ def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
     if t.get("train_views") is not None:
         views = int(t.get("train_views") or 0) + int(t.get("holdout_views") or 0)
     return Model(id=entry.id, product=entry.product, version=entry.version,
-                 created=meta.get("created"), status="error" if entry.error else "ready",
+                 created=meta.get("created"),
+                 status="error" if entry.error or (entry.load_error and entry.detector is None)
+                 else "ready",
                  loaded=entry.detector is not None, error=entry.error or entry.load_error,
                  gaussians=t.get("gaussians"), training_psnr=_num(t.get("holdout_psnr")),
                  training_ssim=_num(t.get("holdout_ssim")), training_seconds=_num(t.get("seconds")),
