@@ -30,8 +30,8 @@ from .features import FeatureExtractor
 
 @dataclass(frozen=True)
 class CoarseConfig:
-    top_k: int = 6  # views confirmed with SIFT
-    hypotheses: int = 3  # starting poses handed to refinement
+    top_k: int = 8  # views confirmed with SIFT
+    hypotheses: int = 4  # starting poses handed to refinement
     sift_side: int = 256  # images are scaled to this longer side for SIFT
     ratio: float = 0.8  # Lowe's ratio test
     min_inliers: int = 8  # below this a match gives no correction
@@ -109,7 +109,10 @@ class CoarseSearch:
                 # pixel coordinates of the SIFT images -> the query's resolution
                 cam, corrected = self._corrected(cam, M, v_shape, q_shape, w, h)
             hyps.append(Hypothesis(cam, i, float(sims[i]), inliers, corrected))
-        hyps.sort(key=lambda hy: (hy.inliers, hy.similarity), reverse=True)
+        # a handful of RANSAC inliers happens by chance: below min_inliers a match does
+        # not outrank the descriptor's order
+        hyps.sort(key=lambda hy: (hy.inliers if hy.inliers >= cfg.min_inliers else 0,
+                                  hy.similarity), reverse=True)
         return hyps[: cfg.hypotheses]
 
     def _match(self, v_pts, v_desc, q_pts, q_desc):

@@ -47,7 +47,7 @@ class RefineConfig:
     # lm
     levels: tuple[int, ...] = (32, 64, 128)  # longer image side per level, coarse to fine
     iterations: tuple[int, ...] = (12, 8, 5)  # most LM iterations per level
-    screen_iterations: int = 4  # per hypothesis at the coarsest level before choosing
+    screen_iterations: int = 3  # per hypothesis at the coarsest level before choosing
     fd_step: float = 1e-3  # finite-difference step (radians / scene units)
     damping: float = 1e-3
     tolerance: float = 1e-5  # stop a level when the step is below this
@@ -197,25 +197,38 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
     return T, cost, converged
 
 
+def _levels_for(config: RefineConfig, side: int) -> list[tuple[int, int, float]]:
+    """(side, iterations, blur) per level, levels above the query's own size merged into
+    one level at that size (never upsample the query)."""
+    levels: list[tuple[int, int, float]] = []
+    for lv, it, sg in zip(config.levels, config.iterations, config.blur_sigma):
+        lv = min(lv, side)
+        if levels and levels[-1][0] == lv:
+            levels[-1] = (lv, levels[-1][1] + it, sg)
+        else:
+            levels.append((lv, it, sg))
+    return levels
+
+
 def _refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, background) -> PoseResult:
     starts = [c.to(cloud.device) for c in starts]
+    levels = _levels_for(config, max(starts[0].width, starts[0].height))
     renders = 0
     # screen every hypothesis briefly at the coarsest level
-    side0 = config.levels[0]
+    side0, iters0, sigma0 = levels[0]
     candidates = []
     for i, cam in enumerate(starts):
-        level = _Level(cloud, cam, query, side0, config.blur_sigma[0], background)
+        level = _Level(cloud, cam, query, side0, sigma0, background)
         eye = torch.eye(4, device=cloud.device, dtype=cam.world_to_cam.dtype)
         state: dict = {}
-        n = config.screen_iterations if len(starts) > 1 else config.iterations[0]
+        n = config.screen_iterations if len(starts) > 1 else iters0
         T, cost, conv = _lm_iterations(level, cam.world_to_cam, eye, config, n, state)
         renders += level.renders
         candidates.append((cost, i, T, state, conv))
     cost, best, T, state, converged = min(candidates, key=lambda c: c[0])
     cam = starts[best]
     w2c = cam.world_to_cam
-    for li, (side, iters, sigma) in enumerate(zip(config.levels, config.iterations,
-                                                  config.blur_sigma)):
+    for li, (side, iters, sigma) in enumerate(levels):
         if li == 0 and len(starts) == 1:
             continue  # already done at full length above
         left = iters - config.screen_iterations if li == 0 else iters
