@@ -445,9 +445,10 @@ def _alpha(sp: Tensor, px: Tensor, py: Tensor):
 
 
 def _features(sp: Tensor) -> Tensor:
-    """Per-slot ``(r, g, b, 1, z)`` as ``[C, CHUNK, 5]``; padding slots are 0."""
+    """Per-slot ``(r, g, b, 1, z)`` as ``[C, 5, CHUNK]``; padding slots are 0. (Channels
+    before slots: the batched products below are several times faster this way round.)"""
     ones = (sp[5] > 0).to(sp.dtype)  # padding has opacity 0
-    return torch.stack([sp[6], sp[7], sp[8], ones, sp[9]], -1)
+    return torch.stack([sp[6], sp[7], sp[8], ones, sp[9]], 1)
 
 
 def _carry(total: Tensor, first: Tensor) -> Tensor:
@@ -487,28 +488,28 @@ def _forward_blocks(params: Tensor, layout: _Layout, save: bool):
     alpha, dx, dy = _alpha(sp, px, py)
     feats = _features(sp)
     w, extra = _weights(alpha, layout, save)
-    out = torch.bmm(w, feats)
+    out = torch.bmm(feats, w.transpose(1, 2))  # [C, 5, P]
     return out, ((sp, dx, dy, w, feats) + extra if save else None)
 
 
 def _scatter_tiles(chunk_out: Tensor, layout: _Layout, width: int, height: int) -> Tensor:
-    """Per-chunk sums ``[C, P, K]`` -> image ``[K, H, W]``."""
-    k = chunk_out.shape[-1]
+    """Per-chunk sums ``[C, K, P]`` -> image ``[K, H, W]``."""
+    k = chunk_out.shape[1]
     ntiles = layout.tiles_x * layout.tiles_y
-    tiles = chunk_out.new_zeros(ntiles, TILE * TILE * k)
-    tiles.index_add_(0, layout.chunk_tile, chunk_out.reshape(-1, TILE * TILE * k))
-    img = tiles.reshape(layout.tiles_y, layout.tiles_x, TILE, TILE, k).permute(4, 0, 2, 1, 3)
+    tiles = chunk_out.new_zeros(ntiles, k * TILE * TILE)
+    tiles.index_add_(0, layout.chunk_tile, chunk_out.reshape(-1, k * TILE * TILE))
+    img = tiles.reshape(layout.tiles_y, layout.tiles_x, k, TILE, TILE).permute(2, 0, 3, 1, 4)
     return img.reshape(k, layout.tiles_y * TILE, layout.tiles_x * TILE)[:, :height, :width]
 
 
 def _gather_tiles(grad_img: Tensor, layout: _Layout) -> Tensor:
-    """Image gradient ``[K, H, W]`` -> per-chunk ``[C, P, K]`` (zero outside the image)."""
+    """Image gradient ``[K, H, W]`` -> per-chunk ``[C, K, P]`` (zero outside the image)."""
     k, height, width = grad_img.shape
     th, tw = layout.tiles_y * TILE, layout.tiles_x * TILE
     g = torch.nn.functional.pad(grad_img, (0, tw - width, 0, th - height))
-    g = g.reshape(k, layout.tiles_y, TILE, layout.tiles_x, TILE).permute(1, 3, 2, 4, 0)
-    g = g.reshape(layout.tiles_x * layout.tiles_y, TILE * TILE * k)
-    return g.index_select(0, layout.chunk_tile).reshape(-1, TILE * TILE, k)
+    g = g.reshape(k, layout.tiles_y, TILE, layout.tiles_x, TILE).permute(1, 3, 0, 2, 4)
+    g = g.reshape(layout.tiles_x * layout.tiles_y, k * TILE * TILE)
+    return g.index_select(0, layout.chunk_tile).reshape(-1, k, TILE * TILE)
 
 
 class _Composite(torch.autograd.Function):
@@ -527,9 +528,10 @@ class _Composite(torch.autograd.Function):
     def backward(ctx, grad_img):
         sp, dx, dy, w, feats, t_incl, live_ratio = ctx.saved_tensors
         layout = ctx.layout
-        g = _gather_tiles(grad_img.contiguous(), layout)  # [C, P, 5]
-        h = torch.bmm(g, feats.transpose(1, 2))  # [C, P, CHUNK]: d loss / d w_i per pixel
-        grad_f = torch.bmm(w.transpose(1, 2), g)  # [C, CHUNK, 5]
+        gt = _gather_tiles(grad_img.contiguous(), layout)  # [C, 5, P]
+        # d loss / d w_i per pixel [C, P, CHUNK], and d loss / d features [C, 5, CHUNK]
+        h = torch.bmm(gt.transpose(1, 2).contiguous(), feats)
+        grad_f = torch.bmm(gt, w)
         # d out / d alpha_i = T_i h_i - S_i / (1 - alpha_i) = (T_incl_i h_i - S_i) / (1 - alpha_i)
         # with S_i the sum of h_j w_j over the slots j behind i in the same pixel (0 once the
         # pixel has stopped, as T_incl_i is).
@@ -555,7 +557,7 @@ class _Composite(torch.autograd.Function):
         grads = torch.stack([
             ca * s_x + cb * s_y, cb * s_x + cc * s_y,  # u, v
             -0.5 * s_xx, -s_xy, -0.5 * s_yy,  # conic
-            grad_op, grad_f[..., 0], grad_f[..., 1], grad_f[..., 2], grad_f[..., 4],
+            grad_op, grad_f[:, 0], grad_f[:, 1], grad_f[:, 2], grad_f[:, 4],
         ]).reshape(_NPARAM, -1)
         grad_params = grads.new_zeros(_NPARAM, ctx.m + 1).index_add_(1, layout.slot_gid, grads)
         return grad_params[:, :-1].T, None, None, None
