@@ -431,17 +431,27 @@ def _alpha(sp: Tensor, px: Tensor, py: Tensor):
     dy = py - v[:, None, :]  # [C, TILE(i), CHUNK]
     hx = (-0.5 * ca)[:, None, :] * dx
     by = (-cb)[:, None, :] * dy
-    qy = (-0.5 * cc)[:, None, :] * dy * dy
-    # power = -0.5 A dx^2 - B dx dy - 0.5 C dy^2 = dx (hx + by) + qy, in place from here on
+    qy = ((-0.5 * cc)[:, None, :] * dy * dy).add_(torch.log(op)[:, None, :])
+    # log(op G) = -0.5 A dx^2 - B dx dy - 0.5 C dy^2 + log op = dx (hx + by) + qy, in place
+    # from here on (padding: op = 0, log op = -inf, alpha = 0)
     power = hx[:, None, :, :] + by[:, :, None, :]  # [C, TILE(i), TILE(j), CHUNK]
     power.mul_(dx[:, None, :, :]).add_(qy[:, :, None, :])
-    alpha = power.exp_().mul_(op[:, None, None, :]).clamp_max_(ALPHA_MAX)
+    alpha = power.exp_().clamp_max_(ALPHA_MAX)
     alpha = alpha.view(u.shape[0], TILE * TILE, CHUNK)
     # x if x > nextafter(ALPHA_MIN, 0) else 0: a single pass (``where`` is slow on CPU)
     below = float(torch.nextafter(torch.tensor(ALPHA_MIN, dtype=alpha.dtype),
                                   torch.tensor(0.0, dtype=alpha.dtype)))
     torch.nn.functional.threshold_(alpha, below, 0.0)
     return alpha, dx, dy
+
+
+@functools.lru_cache(maxsize=16)
+def _moment_basis(dtype, device, tile: int) -> Tensor:
+    """``[6, tile * tile]``: 1, cx, cy, cx^2, cy^2, cx cy at the pixel centres of a tile,
+    about the tile's centre (pixel ``i * tile + j`` for row ``i``, column ``j``)."""
+    c = torch.arange(tile, dtype=dtype, device=device) - 0.5 * (tile - 1)
+    cy, cx = (t.reshape(-1) for t in torch.meshgrid(c, c, indexing="ij"))
+    return torch.stack([torch.ones_like(cx), cx, cy, cx * cx, cy * cy, cx * cy])
 
 
 def _features(sp: Tensor) -> Tensor:
@@ -489,7 +499,7 @@ def _forward_blocks(params: Tensor, layout: _Layout, save: bool):
     feats = _features(sp)
     w, extra = _weights(alpha, layout, save)
     out = torch.bmm(feats, w.transpose(1, 2))  # [C, 5, P]
-    return out, ((sp, dx, dy, w, feats) + extra if save else None)
+    return out, ((sp, w, feats) + extra if save else None)
 
 
 def _scatter_tiles(chunk_out: Tensor, layout: _Layout, width: int, height: int) -> Tensor:
@@ -526,7 +536,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_img):
-        sp, dx, dy, w, feats, t_incl, live_ratio = ctx.saved_tensors
+        sp, w, feats, t_incl, live_ratio = ctx.saved_tensors
         layout = ctx.layout
         gt = _gather_tiles(grad_img.contiguous(), layout)  # [C, 5, P]
         # d loss / d w_i per pixel [C, P, CHUNK], and d loss / d features [C, 5, CHUNK]
@@ -543,16 +553,20 @@ class _Composite(torch.autograd.Function):
         suffix = cs.neg_().add_(tail)
         # d loss / d power = d loss / d alpha * alpha (nothing where alpha is clamped or cut)
         gp = h.mul_(t_incl).sub_(suffix).mul_(live_ratio)
+        # the sums over each slot's pixels of gp times 1, dx, dy, dx^2, dy^2, dx dy, from
+        # moments about the tile's centre (one batched product): dx = ex + cx, dy = ey + cy
+        mom = torch.matmul(_moment_basis(gp.dtype, gp.device, TILE), gp)  # [C, 6, CHUNK]
+        m0, m1, m2, m3, m4, m5 = mom.unbind(1)
+        centre = layout.origin.to(gp.dtype) + 0.5 * TILE  # [C, 2]
+        ex = centre[:, 0:1] - sp[0]
+        ey = centre[:, 1:2] - sp[1]
+        s_x = ex * m0 + m1
+        s_y = ey * m0 + m2
+        s_xx = ex * (ex * m0 + 2.0 * m1) + m3
+        s_yy = ey * (ey * m0 + 2.0 * m2) + m4
+        s_xy = ex * (ey * m0 + m2) + ey * m1 + m5
         op = sp[5]
-        grad_op = gp.sum(1) / torch.where(op > 0, op, torch.ones_like(op))  # [C, CHUNK]
-        gp = gp.view(-1, TILE, TILE, CHUNK)
-        gp_x = gp.sum(1)  # [C, TILE(j), CHUNK]
-        gp_y = gp.sum(2)  # [C, TILE(i), CHUNK]
-        s_x = (gp_x * dx).sum(1)
-        s_xx = (gp_x * dx * dx).sum(1)
-        s_y = (gp_y * dy).sum(1)
-        s_yy = (gp_y * dy * dy).sum(1)
-        s_xy = ((gp * dx[:, None]).sum(2) * dy).sum(1)
+        grad_op = m0 / torch.where(op > 0, op, torch.ones_like(op))  # [C, CHUNK]
         ca, cb, cc = sp[2], sp[3], sp[4]
         grads = torch.stack([
             ca * s_x + cb * s_y, cb * s_x + cc * s_y,  # u, v
