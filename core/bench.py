@@ -1,6 +1,7 @@
 """Command-line benchmarks: ``splatpose bench <name>``.
 
 ``raster``: the rasterizer's speed on a compact object-centred scene (``core.raster``).
+``mad``: train and evaluate every class of a MAD-layout root (``core.bench_mad``).
 Further benchmarks add a function and an entry in ``BENCHMARKS``.
 """
 
@@ -45,6 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "case peaked higher. By default each case runs in a fresh subprocess "
                         "and peak_rss_mb is that process's peak RSS (interpreter and torch "
                         "included, about 'baseline_rss_mb')")
+
+
+    from .bench_mad import add_mad_arguments
+    add_mad_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,4 +168,9 @@ def bench_raster(args: argparse.Namespace) -> int:
     return 0
 
 
-BENCHMARKS = {"raster": bench_raster}
+def bench_mad(args: argparse.Namespace) -> int:
+    from .bench_mad import bench_mad as run_mad
+    return run_mad(args)
+
+
+BENCHMARKS = {"raster": bench_raster, "mad": bench_mad}

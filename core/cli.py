@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("core.bench", "benchmarks: raster, mad"),
     "train": ("core.commands.train", "train a product model from posed defect-free views"),
     "render": ("core.commands.render", "render the frames of a transforms file with a model"),
+    "calibrate": ("core.commands.calibrate", "derive a model's thresholds again from its held-out views"),
     "eval-render": ("core.commands.eval_render", "PSNR/SSIM of renders at a NeRF split's poses"),
     "eval-pose": ("core.commands.eval_pose", "pose accuracy on test views with known poses"),
     "eval": ("core.commands.eval", "MAD-style detection metrics of a model on a test class"),

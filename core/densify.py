@@ -28,7 +28,7 @@ class DensifyConfig:
     percent_dense: float = 0.01  # clone below, split above this share of the scene extent
     reset_every: int = 3000  # opacity reset period
     prune_opacity: float = 0.005
-    max_screen_fraction: float = 0.025  # prune after the first reset: 20 px of 800
+    max_screen_fraction: float = 0.15  # prune after the first reset: radius > 15% of the image
     max_world_fraction: float = 0.1  # ... or larger than this share of the extent
     max_gaussians: int = 1_000_000
 

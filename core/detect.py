@@ -24,7 +24,7 @@ from .features import FeatureExtractor
 from .model import ProductModel
 from .raster import render
 from .refine import PoseResult, RefineConfig, refine, resize_image
-from .score import anomaly_map, resize_map
+from .score import combine_terms, error_terms, resize_map
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,6 @@ class DetectConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     score_size: int = 224
     blur_sigma: float = 4.0
-    alpha_mask: bool = False  # multiply the map by the render's (dilated) alpha
     min_side: int = 16  # smaller query images are rejected
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
@@ -94,6 +93,8 @@ class Detector:
         self.pixel_threshold = cal.get("pixel_threshold")
         self.sensitivity = float(cal.get("sensitivity", 0.5))
         self._score_range = (cal.get("score_min", 0.0), cal.get("score_max", 0.0))
+        # weights of the map's terms (RGB, then each feature layer); None: the paper's 1s
+        self.term_weights: list[float] | None = cal.get("term_weights")
 
     @staticmethod
     def load(model_dir: str | Path, device: str = "cpu",
@@ -157,17 +158,24 @@ class Detector:
         return pose, {"coarse": t1 - t0, "refine": time.perf_counter() - t1}
 
     @torch.no_grad()
+    def error_terms(self, query: Tensor, pose: PoseResult) -> tuple[Tensor, Tensor]:
+        """Unweighted map terms ``[1, 1 + L, S, S]`` of ``query`` (working size) against the
+        render at ``pose``, and that render ``[3, h, w]``."""
+        cam = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
+        rendered = render(self.cloud, cam.to(self.device), self.background).image.clamp(0, 1)
+        return error_terms(query, rendered, self.extractor, size=self.config.score_size), rendered
+
+    def combine(self, terms: Tensor) -> Tensor:
+        """Anomaly map ``[S, S]`` from the terms, with the calibrated weights."""
+        w = self.term_weights
+        return combine_terms(terms, 1.0 if w is None else w[0], None if w is None else w[1:],
+                             self.config.blur_sigma)[0]
+
     def score(self, query: Tensor, pose: PoseResult) -> tuple[Tensor, Tensor]:
         """Anomaly map ``[S, S]`` of ``query`` (working size) against the render at
         ``pose``, and that render ``[3, h, w]``."""
-        cam = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
-        out = render(self.cloud, cam.to(self.device), self.background)
-        mask = None
-        if self.config.alpha_mask:
-            mask = F.max_pool2d(out.alpha[None], 9, 1, 4)[0]
-        amap = anomaly_map(query, out.image, self.extractor, size=self.config.score_size,
-                           blur_sigma=self.config.blur_sigma, mask=mask)
-        return amap, out.image.clamp(0, 1)
+        terms, rendered = self.error_terms(query, pose)
+        return self.combine(terms), rendered
 
     def detect(self, image: Tensor, *, decode_seconds: float = 0.0) -> DetectionResult:
         """One image ``[3, H, W]`` in [0, 1], any size of the views' aspect."""
@@ -199,8 +207,8 @@ class Detector:
         query = self._working_image(image)
         sims = self.coarse.descriptors @ self.extractor.global_descriptor(query[None]).cpu()[0]
         nearest = self.model.train_views[int(sims.argmax())].image.to(self.device)
-        amap = anomaly_map(query, nearest, self.extractor, size=self.config.score_size,
-                           blur_sigma=self.config.blur_sigma)
+        amap = self.combine(error_terms(query, nearest, self.extractor,
+                                        size=self.config.score_size))
         return float(amap.max()), resize_map(amap, (h, w)).cpu()
 
     def detect_bytes(self, data: bytes) -> DetectionResult:

@@ -47,6 +47,32 @@ def gaussian_blur(amap: Tensor, sigma: float) -> Tensor:
     return kornia.filters.gaussian_blur2d(amap, (k, k), (sigma, sigma), border_type="reflect")
 
 
+def error_terms(query: Tensor, render: Tensor, extractor: FeatureExtractor, *,
+                size: int = 224) -> Tensor:
+    """The terms of the map before weighting and blur: ``[B, 1 + L, size, size]`` with the
+    squared RGB error summed over channels first, then one squared feature error per
+    pyramid layer (summed over channels, bilinearly upsampled to ``size``).
+
+    ``query`` and ``render``: ``[3, H, W]`` or ``[B, 3, H, W]`` in [0, 1] (render clamped)."""
+    q, _ = _as_batch(query, "query", 3)
+    r, _ = _as_batch(render, "render", 3)
+    if q.shape[0] != r.shape[0]:
+        raise ValueError(f"query and render batch sizes differ: {q.shape[0]} vs {r.shape[0]}")
+    if size < 1:
+        raise ValueError(f"size must be positive, got {size}")
+    dev = extractor.device
+    hw = (size, size)
+    with torch.no_grad():
+        q = _resize(q.to(dev, torch.float32), hw)
+        r = _resize(r.to(dev, torch.float32).clamp(0.0, 1.0), hw)
+        terms = [(q - r).square().sum(dim=1, keepdim=True)]
+        for f in extractor.pyramid(torch.cat([q, r])):  # one pass for both
+            fq, fr = f.chunk(2)
+            d = (fq - fr).square().sum(dim=1, keepdim=True)
+            terms.append(F.interpolate(d, size=hw, mode="bilinear", align_corners=False))
+    return torch.cat(terms, 1)
+
+
 def anomaly_map(
     query: Tensor,
     render: Tensor,
@@ -55,6 +81,7 @@ def anomaly_map(
     size: int = 224,
     blur_sigma: float | None = 4.0,
     rgb_weight: float = 1.0,
+    layer_weights: list[float] | tuple[float, ...] | None = None,
     mask: Tensor | None = None,
 ) -> Tensor:
     """The paper's anomaly map of ``query`` against its anomaly-free ``render``.
@@ -67,7 +94,9 @@ def anomaly_map(
         size: both images are resized to ``size x size`` (bilinear, antialiased).
         blur_sigma: Gaussian blur of the summed map, in pixels of the ``size`` grid;
             ``None`` or 0 for none.
-        rgb_weight: weight of the RGB term (the feature layers have weight 1 each).
+        rgb_weight: weight of the RGB term.
+        layer_weights: one weight per pyramid layer; default 1 each (the paper). The
+            detector passes weights calibrated on normal views (``core.calibrate``).
         mask: optional ``[1, H, W]``, ``[H, W]`` or ``[B, 1, H, W]`` weights in [0, 1]
             (e.g. the render's alpha), resized to ``size`` and multiplied into the map
             after the blur. Off by default: it suppresses background differences, but
@@ -83,34 +112,32 @@ def anomaly_map(
         >>> float(anomaly_map(img, img, fx).max())
         0.0
     """
-    q, single = _as_batch(query, "query", 3)
-    r, _ = _as_batch(render, "render", 3)
-    if q.shape[0] != r.shape[0]:
-        raise ValueError(f"query and render batch sizes differ: {q.shape[0]} vs {r.shape[0]}")
-    if size < 1:
-        raise ValueError(f"size must be positive, got {size}")
-    out_device = q.device
-    dev = extractor.device
-    hw = (size, size)
-    with torch.no_grad():
-        q = _resize(q.to(dev, torch.float32), hw)
-        r = _resize(r.to(dev, torch.float32).clamp(0.0, 1.0), hw)
-        amap = rgb_weight * (q - r).square().sum(dim=1, keepdim=True)  # [B, 1, S, S]
-        feats = extractor.pyramid(torch.cat([q, r]))
-        for f in feats:
-            fq, fr = f.chunk(2)
-            d = (fq - fr).square().sum(dim=1, keepdim=True)
-            amap = amap + F.interpolate(d, size=hw, mode="bilinear", align_corners=False)
-        if blur_sigma:
-            amap = gaussian_blur(amap, float(blur_sigma))
-        if mask is not None:
-            m = mask.unsqueeze(0) if mask.dim() == 2 else mask
-            m, _ = _as_batch(m, "mask", 1)
-            if m.shape[0] not in (1, amap.shape[0]):
-                raise ValueError(f"mask batch {m.shape[0]} does not match {amap.shape[0]}")
-            amap = amap * _resize(m.to(dev, torch.float32), hw)
-        amap = amap.squeeze(1).to(out_device)
+    single = query.dim() == 3
+    terms = error_terms(query, render, extractor, size=size)
+    amap = combine_terms(terms, rgb_weight, layer_weights, blur_sigma)
+    if mask is not None:
+        m = mask.unsqueeze(0) if mask.dim() == 2 else mask
+        m, _ = _as_batch(m, "mask", 1)
+        if m.shape[0] not in (1, amap.shape[0]):
+            raise ValueError(f"mask batch {m.shape[0]} does not match {amap.shape[0]}")
+        amap = amap * _resize(m.to(amap.device, torch.float32), (size, size))[:, 0]
+    amap = amap.to(query.device)
     return amap[0] if single else amap
+
+
+def combine_terms(terms: Tensor, rgb_weight: float = 1.0,
+                  layer_weights: list[float] | tuple[float, ...] | None = None,
+                  blur_sigma: float | None = 4.0) -> Tensor:
+    """Weighted sum of :func:`error_terms` ``[B, 1 + L, S, S]``, blurred: ``[B, S, S]``."""
+    n_layers = terms.shape[1] - 1
+    lw = [1.0] * n_layers if layer_weights is None else [float(w) for w in layer_weights]
+    if len(lw) != n_layers:
+        raise ValueError(f"{len(lw)} layer weights for {n_layers} pyramid layers")
+    weights = torch.tensor([rgb_weight, *lw], device=terms.device).view(1, -1, 1, 1)
+    amap = (terms * weights).sum(1, keepdim=True)
+    if blur_sigma:
+        amap = gaussian_blur(amap, float(blur_sigma))
+    return amap[:, 0]
 
 
 def image_score(amap: Tensor) -> Tensor:

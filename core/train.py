@@ -277,6 +277,12 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
         out = render(GaussianCloud(**params), cams[i], background)
         loss = photometric_loss(out.image, images[i], config.ssim_weight)
         loss.backward()
+        # evaluate before this step's densification (an opacity reset would spoil it)
+        evaluated = holdout and (step % config.eval_every == 0 or step == config.iterations)
+        if evaluated:
+            holdout_psnr = evaluate(GaussianCloud(**params).detach(), holdout, background)[0]
+            history.append({"iteration": step, "holdout_psnr": holdout_psnr,
+                            "gaussians": params["means"].shape[0], "loss": float(loss.detach())})
         strategy.step_post_backward(params, optimizer, out, step, cams[i].width, cams[i].height)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
@@ -284,11 +290,6 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
             if group["name"] == "means":
                 group["lr"] = lrs["means"] * decay**step
 
-        evaluated = holdout and (step % config.eval_every == 0 or step == config.iterations)
-        if evaluated:
-            holdout_psnr = evaluate(GaussianCloud(**params).detach(), holdout, background)[0]
-            history.append({"iteration": step, "holdout_psnr": holdout_psnr,
-                            "gaussians": params["means"].shape[0], "loss": float(loss.detach())})
         if progress is not None and (step % report_every == 0 or evaluated
                                      or step == config.iterations):
             elapsed = time.perf_counter() - start

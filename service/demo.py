@@ -32,9 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-start", action="store_true",
                    help="fail instead of starting a service when none answers at --url")
     p.add_argument("--class-index", type=int, default=3, help="which synthetic creature")
-    p.add_argument("--size", type=int, default=64, help="image size (pixels)")
-    p.add_argument("--views", type=int, default=40, help="about this many training views")
-    p.add_argument("--iterations", type=int, default=600, help="training iterations")
+    p.add_argument("--size", type=int, default=96, help="image size (pixels)")
+    p.add_argument("--views", type=int, default=105, help="about this many training views")
+    p.add_argument("--iterations", type=int, default=1500, help="training iterations")
     p.add_argument("--defect", default="Missing", choices=["Burrs", "Missing", "Stains"])
     p.add_argument("--workdir", help="keep the generated data here (default: a temp dir)")
     p.add_argument("--timeout", type=float, default=1800, help="give up after (seconds)")

@@ -34,7 +34,7 @@ def tiny_train_config(**overrides):
     from core.train import TrainConfig
 
     cfg = TrainConfig(iterations=400, size=TINY_SIZE, init_points=2500, hull_grid=48,
-                      eval_every=200, max_gaussians=8000,
+                      eval_every=200, max_gaussians=8000, holdout_every=20,
                       densify=DensifyConfig(start=100, stop=350, every=50, reset_every=10_000,
                                             max_gaussians=8000))
     return cfg.with_overrides(**overrides)

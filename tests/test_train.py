@@ -15,6 +15,7 @@ def test_holdout_split_is_every_tenth():
     views = list(range(40))
     train, held = split_holdout(views, 10)
     assert held == [0, 10, 20, 30] and len(train) == 36
+    assert split_holdout(views[:15], 10) == (views[:15], [])  # too few to spare any
 
 
 def test_visual_hull_points_lie_on_the_object(tiny_class):
