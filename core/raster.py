@@ -108,14 +108,23 @@ def render(
 
 
 # --- projection --------------------------------------------------------------------------
-def _quat_to_rotmat(q: Tensor) -> Tensor:
-    """Rotation matrices ``[N, 3, 3]`` of unit wxyz quaternions ``[N, 4]``."""
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(-1, 3, 3)
+# Written on rows [k, N] (one contiguous row per component): per-Gaussian 2x3 and 3x3
+# products on [N, ...] layouts go through strided or batched kernels that are several times
+# slower on CPU than whole-row elementwise operations.
+@functools.lru_cache(maxsize=8)
+def _quat_forms(dtype, device) -> Tensor:
+    """``D [9, 16]``: row ``3 i + j`` holds the symmetric 4x4 ``D_ij`` with
+    ``R_ij = q^T D_ij q`` for a unit wxyz quaternion ``q`` (rotation matrix ``R``)."""
+    d = torch.zeros(9, 4, 4, dtype=torch.float64)
+    w, x, y, z = range(4)
+    for ij, diag in ((0, (1, 1, -1, -1)), (4, (1, -1, 1, -1)), (8, (1, -1, -1, 1))):
+        for k, c in enumerate(diag):  # w^2 + x^2 - y^2 - z^2, ...
+            d[ij, k, k] = c
+    for ij, a, b, c in ((1, x, y, 1), (1, w, z, -1), (2, x, z, 1), (2, w, y, 1),
+                        (3, x, y, 1), (3, w, z, 1), (5, y, z, 1), (5, w, x, -1),
+                        (6, x, z, 1), (6, w, y, -1), (7, y, z, 1), (7, w, x, 1)):
+        d[ij, a, b] = d[ij, b, a] = c  # the term 2 c q_a q_b
+    return d.reshape(9, 16).to(dtype=dtype, device=device)
 
 
 @dataclass
@@ -132,60 +141,69 @@ def _project(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> _Projecte
     respect to the means, log-scales, quaternions and ``viewmat``."""
     intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
             int(camera.width), int(camera.height))
-    means2d, conics, depths, cov_diag, radii = _ProjectFn.apply(
+    means2d, conics_t, depths, cov_t, radii = _ProjectFn.apply(
         cloud.means, cloud.log_scales, cloud.quats, viewmat, intr)
-    return _Projected(means2d, conics, cov_diag, depths, radii)
+    return _Projected(means2d, conics_t.T, cov_t.T, depths, radii)
+
+
+def _fov_limits(intr):
+    """Bounds of x/z and y/z in the Jacobian: 1.3 x the half field of view, in gsplat's
+    form (equal to 3DGS's for a centred principal point)."""
+    fx, fy, cx, cy, width, height = intr
+    lim_x = (FOV_CLAMP - 1) * 0.5 * width / fx
+    lim_y = (FOV_CLAMP - 1) * 0.5 * height / fy
+    return (-(cx / fx) - lim_x, (width - cx) / fx + lim_x,
+            -(cy / fy) - lim_y, (height - cy) / fy + lim_y)
 
 
 def _project_forward(means, log_scales, quats, viewmat, intr):
     fx, fy, cx, cy, width, height = intr
-    rot_w, trans_w = viewmat[:3, :3], viewmat[:3, 3]
-    p = means @ rot_w.T + trans_w  # [N, 3]
-    x, y, z = p.unbind(-1)
+    lo_x, hi_x, lo_y, hi_y = _fov_limits(intr)
+    rot_w = viewmat[:3, :3]
+    means_t = means.T.contiguous()  # [3, N]
+    pc = torch.addmm(viewmat[:3, 3:4], rot_w, means_t)  # camera space [3, N]
+    x, y, z = pc[0], pc[1], pc[2]
     in_front = z > NEAR_PLANE
-    zs = torch.where(in_front, z, torch.ones_like(z))  # safe for the culled ones
-    iz = 1.0 / zs
-    u = fx * x * iz + cx
-    v = fy * y * iz + cy
-    # Jacobian of the projection with x/z, y/z clamped (3DGS: 1.3 x tan(fov/2)); the
-    # limits follow gsplat's form, which equals 3DGS's for a centred principal point.
-    lim_x = (FOV_CLAMP - 1) * 0.5 * width / fx
-    lim_y = (FOV_CLAMP - 1) * 0.5 * height / fy
+    iz = torch.where(in_front, z, torch.ones_like(z)).reciprocal_()  # safe when culled
     xz, yz = x * iz, y * iz
-    lo_x, hi_x = -(cx / fx) - lim_x, (width - cx) / fx + lim_x
-    lo_y, hi_y = -(cy / fy) - lim_y, (height - cy) / fy + lim_y
+    u, v = xz * fx + cx, yz * fy + cy
     tx, ty = xz.clamp(lo_x, hi_x), yz.clamp(lo_y, hi_y)
-    # J W (W: the view rotation), row by row [N, 2, 3]
-    fz, gz = fx * iz, fy * iz
-    jw = torch.stack([fz[:, None] * rot_w[0] - (fz * tx)[:, None] * rot_w[2],
-                      gz[:, None] * rot_w[1] - (gz * ty)[:, None] * rot_w[2]], 1)
-    scales = log_scales.exp()
-    qn = quats.norm(dim=-1, keepdim=True)
-    qh = quats / qn
-    rq = _quat_to_rotmat(qh)
-    rs = rq * scales[:, None, :]  # R_q S [N, 3, 3]
-    # T = J W R_q S, whose Gram matrix (+ the low-pass) is the 2D covariance
-    t = torch.bmm(jw, rs)  # [N, 2, 3]
-    cov = torch.bmm(t, t.transpose(1, 2)).reshape(-1, 4)  # [N, 4]: a, b, b, c
-    a, b, c = cov[:, 0] + EPS2D, cov[:, 1], cov[:, 3] + EPS2D
+    fz, gz = iz * fx, iz * fy
+    # J W (J: Jacobian of the projection, W: view rotation) as [2, 3, N]
+    jw = torch.stack([rot_w[0, :, None] * fz - rot_w[2, :, None] * (fz * tx),
+                      rot_w[1, :, None] * gz - rot_w[2, :, None] * (gz * ty)])
+    q = quats.T.contiguous()  # [4, N]
+    qn = (q * q).sum(0).sqrt_()
+    qh = q / qn
+    rq = (_quat_forms(q.dtype, q.device) @ (qh[:, None] * qh[None]).reshape(16, -1))
+    rq = rq.view(3, 3, -1)
+    scales = log_scales.T.exp()  # [3, N]
+    rs = rq * scales[None]  # R_q S
+    # T = J W R_q S [2, 3, N]; its Gram matrix plus the low-pass is the 2D covariance
+    t = (jw[:, :, None] * rs[None]).sum(1)
+    cov = (t[:, None] * t[None]).sum(2)  # [2, 2, N]
+    a, b, c = cov[0, 0] + EPS2D, cov[0, 1], cov[1, 1] + EPS2D
     det = a * c - b * b
     ok = in_front & (det > 0)
-    inv_det = torch.where(ok, 1.0 / torch.where(ok, det, torch.ones_like(det)),
+    inv_det = torch.where(ok, torch.where(ok, det, torch.ones_like(det)).reciprocal(),
                           torch.zeros_like(det))  # conic 0 (and no gradient) when culled
-    conics = torch.stack([c * inv_det, -b * inv_det, a * inv_det], -1)
+    conics = torch.stack([c * inv_det, -b * inv_det, a * inv_det])  # [3, N]
     mid = 0.5 * (a + c)
-    lam = mid + (mid * mid - det).clamp_min(0.1).sqrt()
+    lam = mid + (mid * mid - det).clamp_min_(0.1).sqrt_()
     radii = torch.ceil(3.0 * lam.sqrt())
     on_screen = (u + radii > 0) & (u - radii < width) & (v + radii > 0) & (v - radii < height)
     radii = torch.where(ok & on_screen, radii, torch.zeros_like(radii)).long()
     means2d = torch.stack([u, v], -1)
-    saved = (means, viewmat, p, iz, xz, yz, in_front, ok, jw, scales, qn, qh, rq, rs, t, conics)
-    return means2d, conics, z, torch.stack([a, c], -1), radii, saved
+    saved = (means_t, viewmat, x, y, iz, xz, yz, tx, ty, in_front, ok, jw, scales, qn, qh,
+             rq, rs, t, conics)
+    return means2d, conics, z, torch.stack([a, c]), radii, saved
 
 
 class _ProjectFn(torch.autograd.Function):
-    """The projection with a hand-written backward (autograd over its ~60 small ops costs
-    more than the compositing on small images)."""
+    """The projection with a hand-written backward (autograd over its many small
+    operations costs more than the compositing on small images). Outputs ``means2d
+    [N, 2]``, conics ``[3, N]``, depths ``[N]``, the 2D covariance's diagonal ``[2, N]`` and
+    the radii ``[N]`` (the last two without gradient)."""
 
     @staticmethod
     def forward(ctx, means, log_scales, quats, viewmat, intr):
@@ -199,100 +217,57 @@ class _ProjectFn(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_m2d, g_con, g_z, _g_cov, _g_radii):
         fx, fy, cx, cy, width, height = ctx.intr
-        (means, viewmat, p, iz, xz, yz, in_front, ok, jw, scales, qn, qh, rq, rs, t,
-         conics) = ctx.saved_tensors
+        (means_t, viewmat, x, y, iz, xz, yz, tx, ty, in_front, ok, jw, scales, qn, qh,
+         rq, rs, t, conics) = ctx.saved_tensors
         rot_w = viewmat[:3, :3]
-        x = p[:, 0]
-        y = p[:, 1]
-        # conic = cov^-1: d cov = -Q dQ Q (B appears once in conic, b twice in cov)
-        okf = ok.to(p.dtype)
-        ga_, gb_, gc_ = (g_con * okf[:, None]).unbind(-1)
-        qa, qb, qc = conics.unbind(-1)
-        gq01 = 0.5 * gb_
-        # (Q G Q) for symmetric Q = [[qa, qb], [qb, qc]], G = [[ga_, gq01], [gq01, gc_]]
-        m00 = qa * ga_ + qb * gq01
-        m01 = qa * gq01 + qb * gc_
-        m10 = qb * ga_ + qc * gq01
-        m11 = qb * gq01 + qc * gc_
-        g_a = -(m00 * qa + m01 * qb)
-        g_c = -(m10 * qb + m11 * qc)
+        dtype = x.dtype
+        # conic = cov^-1: d cov = -Q dQ Q (B appears once in the conic, b twice in cov)
+        gA, gB, gC = g_con
+        qa, qb, qc = conics
+        gq01 = 0.5 * gB
+        m00 = qa * gA + qb * gq01
+        m01 = qa * gq01 + qb * gC
+        m10 = qb * gA + qc * gq01
+        m11 = qb * gq01 + qc * gC
         g_b = -2.0 * (m00 * qb + m01 * qc)
-        # cov = T T^T: dT = 2 sym(Gc) T
-        g_t0 = 2.0 * g_a[:, None] * t[:, 0] + g_b[:, None] * t[:, 1]
-        g_t1 = g_b[:, None] * t[:, 0] + 2.0 * g_c[:, None] * t[:, 1]
-        g_t = torch.stack([g_t0, g_t1], 1)  # [N, 2, 3]
+        # d cov / d T for cov = T T^T: g_T = (G + G^T) T, G = [[g_a, g_b / 2], [., g_c]]
+        g2 = torch.stack([-2.0 * (m00 * qa + m01 * qb), g_b,
+                          g_b, -2.0 * (m10 * qb + m11 * qc)]).view(2, 2, -1)
+        g_t = (g2[:, :, None] * t[None]).sum(1)  # [2, 3, N]
         # T = JW RS
-        g_jw = torch.bmm(g_t, rs.transpose(1, 2))  # [N, 2, 3]
-        g_rs = torch.bmm(jw.transpose(1, 2), g_t)  # [N, 3, 3]
-        g_scale = (g_rs * rq).sum(1)  # [N, 3]
-        g_log_scales = g_scale * scales
-        g_rq = g_rs * scales[:, None, :]
-        g_quats = _quat_rotmat_backward(qh, qn, g_rq)
-        # JW rows: row0 = fz W0 - fz tx W2, row1 = gz W1 - gz ty W2
-        tx = xz.clamp(-(cx / fx) - (FOV_CLAMP - 1) * 0.5 * width / fx,
-                      (width - cx) / fx + (FOV_CLAMP - 1) * 0.5 * width / fx)
-        ty = yz.clamp(-(cy / fy) - (FOV_CLAMP - 1) * 0.5 * height / fy,
-                      (height - cy) / fy + (FOV_CLAMP - 1) * 0.5 * height / fy)
-        d0 = g_jw[:, 0] @ rot_w[0]  # d/d(fz) of row 0's W0 term   [N]
-        d02 = g_jw[:, 0] @ rot_w[2]
-        d1 = g_jw[:, 1] @ rot_w[1]
-        d12 = g_jw[:, 1] @ rot_w[2]
-        fz, gz = fx * iz, fy * iz
-        g_iz = fx * (d0 - tx * d02) + fy * (d1 - ty * d12)
-        g_tx = -fz * d02
-        g_ty = -gz * d12
-        g_xz = g_tx * ((xz == tx).to(p.dtype))
-        g_yz = g_ty * ((yz == ty).to(p.dtype))
-        # u = fx x iz + cx, v = fy y iz + cy, and x/z, y/z
-        gu, gv = g_m2d.unbind(-1)
-        g_x = (fx * gu + g_xz) * iz
-        g_y = (fy * gv + g_yz) * iz
-        g_iz = g_iz + (fx * gu + g_xz) * x + (fy * gv + g_yz) * y
-        g_zz = g_z - g_iz * iz * iz * in_front.to(p.dtype)
-        g_p = torch.stack([g_x, g_y, g_zz], -1)  # [N, 3]
-        g_means = g_p @ rot_w
+        g_jw = (g_t[:, None] * rs[None]).sum(2)  # [2, 3, N]
+        g_rs = (jw[:, :, None] * g_t[:, None]).sum(0)  # [3, 3, N]
+        g_log_scales = ((g_rs * rq).sum(0) * scales).T
+        # R_ij = qh^T D_ij qh: d/dqh = 2 (sum_ij g_ij D_ij) qh, then the unit-sphere tangent
+        g_rq = (g_rs * scales[None]).reshape(9, -1)
+        m = (_quat_forms(dtype, x.device).T @ g_rq).view(4, 4, -1)
+        g_qh = 2.0 * (m * qh[None]).sum(1)
+        g_quats = ((g_qh - qh * (qh * g_qh).sum(0)) / qn).T
+        # JW rows: fz W0 - fz tx W2 and gz W1 - gz ty W2
+        a0 = rot_w @ g_jw[0]  # rows: W0 . g, W1 . g, W2 . g   [3, N]
+        a1 = rot_w @ g_jw[1]
+        fz, gz = iz * fx, iz * fy
+        g_iz = fx * (a0[0] - tx * a0[2]) + fy * (a1[1] - ty * a1[2])
+        g_xz = -fz * a0[2] * (xz == tx).to(dtype)  # through tx = clamp(x / z)
+        g_yz = -gz * a1[2] * (yz == ty).to(dtype)
+        # u = fx x/z + cx, v = fy y/z + cy
+        gu, gv = g_m2d.T
+        hx = fx * gu + g_xz
+        hy = fy * gv + g_yz
+        g_iz = g_iz + hx * x + hy * y
+        g_pc = torch.stack([hx * iz, hy * iz, g_z - g_iz * iz * iz * in_front.to(dtype)])
+        g_means = (rot_w.T @ g_pc).T
         g_view = None
         if ctx.needs_input_grad[3]:
-            g_rot = g_p.T @ means  # [3, 3] from p = W m + t
-            # from JW = J W: row0 of J = (fz, 0, -fz tx), row1 = (0, gz, -gz ty)
-            j0 = torch.stack([fz, torch.zeros_like(fz), -fz * tx], -1)
-            j1 = torch.stack([torch.zeros_like(gz), gz, -gz * ty], -1)
-            g_rot = g_rot + j0.T @ g_jw[:, 0] + j1.T @ g_jw[:, 1]
+            g_rot = g_pc @ means_t.T  # from pc = W m + t
+            # from JW = J W: J's rows are (fz, 0, -fz tx) and (0, gz, -gz ty)
+            ftx, gty = fz * tx, gz * ty
+            g_rot = g_rot + torch.stack([g_jw[0] @ fz, g_jw[1] @ gz,
+                                         -(g_jw[0] @ ftx) - g_jw[1] @ gty])
             g_view = torch.zeros_like(viewmat)
             g_view[:3, :3] = g_rot
-            g_view[:3, 3] = g_p.sum(0)
+            g_view[:3, 3] = g_pc.sum(1)
         return g_means, g_log_scales, g_quats, g_view, None
-
-
-@functools.lru_cache(maxsize=8)
-def _quat_forms(dtype, device) -> Tensor:
-    """``D [9, 4, 4]``: symmetric matrices with ``R_ij = q^T D_ij q`` for a unit wxyz ``q``
-    (the homogeneous form of :func:`_quat_to_rotmat`)."""
-    d = torch.zeros(9, 4, 4, dtype=dtype, device=device)
-    w, x, y, z = range(4)
-
-    def sq(ij, *cs):  # diagonal terms: coefficient of w^2, x^2, y^2, z^2
-        for k, c in enumerate(cs):
-            d[ij, k, k] = c
-
-    def cross(ij, a, b, c):  # the term 2 c q_a q_b
-        d[ij, a, b] = d[ij, b, a] = c
-
-    sq(0, 1, 1, -1, -1); cross(1, x, y, 1); cross(1, w, z, -1); cross(2, x, z, 1)
-    cross(2, w, y, 1); cross(3, x, y, 1); cross(3, w, z, 1); sq(4, 1, -1, 1, -1)
-    cross(5, y, z, 1); cross(5, w, x, -1); cross(6, x, z, 1); cross(6, w, y, -1)
-    cross(7, y, z, 1); cross(7, w, x, 1); sq(8, 1, -1, -1, 1)
-    return d
-
-
-def _quat_rotmat_backward(qh: Tensor, qn: Tensor, g_r: Tensor) -> Tensor:
-    """d loss / d q ``[N, 4]`` of ``R(q / |q|)`` (``qh = q / |q|``, ``qn = |q|`` [N, 1]),
-    given d loss / d R ``[N, 3, 3]``: ``d R_ij / d qh = 2 D_ij qh``, then the projection
-    onto the tangent of the unit sphere."""
-    forms = _quat_forms(qh.dtype, qh.device).reshape(9, 16)
-    m = (g_r.reshape(-1, 9) @ forms).reshape(-1, 4, 4)
-    g_qh = 2.0 * torch.bmm(m, qh[:, :, None])[:, :, 0]
-    return (g_qh - qh * (qh * g_qh).sum(-1, keepdim=True)) / qn
 
 
 # --- tiles -------------------------------------------------------------------------------
@@ -417,8 +392,9 @@ def _offsets(layout: _Layout, dtype):
 
 
 def _slots(params: Tensor, layout: _Layout) -> Tensor:
-    """Per-slot parameters ``[_NPARAM, C, CHUNK]`` (zeros in the padding)."""
-    padded = torch.cat([params.T, params.new_zeros(_NPARAM, 1)], 1)  # [10, N + 1]
+    """Per-slot parameters ``[_NPARAM, C, CHUNK]`` from ``params [_NPARAM, N]`` (zeros in
+    the padding)."""
+    padded = torch.cat([params, params.new_zeros(_NPARAM, 1)], 1)  # [10, N + 1]
     return padded.index_select(1, layout.slot_gid).reshape(_NPARAM, -1, CHUNK)
 
 
@@ -524,13 +500,13 @@ def _gather_tiles(grad_img: Tensor, layout: _Layout) -> Tensor:
 
 class _Composite(torch.autograd.Function):
     """Front-to-back compositing of the instances of ``layout``, with a hand-written
-    backward. ``params [M, 10]`` (see ``_NPARAM``) -> ``[5, H, W]``: the per-pixel sums of
+    backward. ``params [10, N]`` (see ``_NPARAM``) -> ``[5, H, W]``: the per-pixel sums of
     ``w_i (r, g, b, 1, z)``, ``w_i = alpha_i T_i``."""
 
     @staticmethod
     def forward(ctx, params, layout, width, height):
         out, saved = _forward_blocks(params, layout, save=True)
-        ctx.layout, ctx.m = layout, params.shape[0]
+        ctx.layout, ctx.m = layout, params.shape[1]
         ctx.save_for_backward(*saved)
         return _scatter_tiles(out, layout, width, height)
 
@@ -574,7 +550,7 @@ class _Composite(torch.autograd.Function):
             grad_op, grad_f[:, 0], grad_f[:, 1], grad_f[:, 2], grad_f[:, 4],
         ]).reshape(_NPARAM, -1)
         grad_params = grads.new_zeros(_NPARAM, ctx.m + 1).index_add_(1, layout.slot_gid, grads)
-        return grad_params[:, :-1].T, None, None, None
+        return grad_params[:, :-1], None, None, None
 
 
 def _render_torch(cloud: GaussianCloud, camera: Camera, background: Tensor,
@@ -593,8 +569,8 @@ def _render_torch(cloud: GaussianCloud, camera: Camera, background: Tensor,
         layout = _layout(*_extents(proj, opac.detach(), order, width, height), order,
                          len(cloud), width, height)
 
-    params = torch.cat([means2d, proj.conics, opac[:, None], cloud.rgb,
-                        proj.depths[:, None]], 1)  # [N, 10]
+    params = torch.cat([means2d.T, proj.conics.T, opac[None], cloud.rgb.T,
+                        proj.depths[None]])  # [10, N]
     grad = torch.is_grad_enabled() and params.requires_grad
     out = None
     for piece in _split(layout):
