@@ -199,8 +199,8 @@ def _median_colour(points: Tensor, views: list[View], max_views: int = 24) -> Te
 
 
 def initial_cloud(views: list[View], config: TrainConfig, generator: torch.Generator) -> GaussianCloud:
-    points, rgb, voxel = visual_hull_points(views, config.init_points, config.hull_grid,
-                                            generator=generator)
+    n = min(config.init_points, config.densify.max_gaussians)
+    points, rgb, voxel = visual_hull_points(views, n, config.hull_grid, generator=generator)
     return GaussianCloud.from_points(points, rgb.clamp(0.02, 0.98), 0.5 * voxel, opacity=0.1)
 
 

@@ -20,6 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-gaussians", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="skip the retrieval index and threshold calibration (no detection)")
     p.add_argument("--json", action="store_true", help="print the model metadata as JSON")
 
 
@@ -42,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     config = TrainConfig.preset(args.preset, size=args.size, iterations=args.iterations,
                                 max_gaussians=args.max_gaussians, seed=args.seed)
     views = load_train_views(args.dataset, config.size)
-    model = build_model(views, config, progress=progress_bar, device=args.device)
+    model = build_model(views, config, progress=progress_bar, device=args.device,
+                        calibrate_model=not args.no_calibrate)
     model.save(args.out)
     meta = model.metadata
     if args.json:
