@@ -283,15 +283,15 @@ _MAX_SLOT_PIXELS = 1 << 20  # slot x pixel elements per compositing call: cache-
 
 
 def _extents(proj: _Projected, opac: Tensor, order: Tensor, width: int, height: int):
-    """Inclusive pixel boxes ``(x0, x1, y0, y1)`` [M] (int64) that hold every pixel centre
+    """Inclusive pixel boxes ``(x0, x1, y0, y1)`` [M] (int32) that hold every pixel centre
     where the Gaussians ``order`` reach ``alpha >= ALPHA_MIN``: the extent of the ellipse
     ``d^T Sigma^-1 d <= 2 ln(255 opacity)``, cut to the image."""
-    m2d = proj.means2d.detach()[order]
-    k = 2.0 * torch.log((opac[order] / ALPHA_MIN).clamp_min(1.0))
-    ext = (k[:, None] * proj.cov_diag[order]).sqrt() * 1.0001 + 1e-3  # [M, 2]
-    lo = torch.ceil(m2d - ext - 0.5).clamp_min(0).long()
-    hi = torch.floor(m2d + ext - 0.5).long()
-    return (lo[:, 0], hi[:, 0].clamp_max(width - 1), lo[:, 1], hi[:, 1].clamp_max(height - 1))
+    m2d = proj.means2d.detach().T.index_select(1, order)  # [2, M]
+    k = 2.0 * torch.log((opac.index_select(0, order) / ALPHA_MIN).clamp_min_(1.0))
+    ext = (proj.cov_diag.T.index_select(1, order) * k).sqrt_().mul_(1.0001).add_(1e-3)
+    lo = torch.ceil(m2d - ext - 0.5).clamp_min_(0).int()
+    hi = torch.floor(m2d + ext - 0.5).int()
+    return lo[0], hi[0].clamp_max_(width - 1), lo[1], hi[1].clamp_max_(height - 1)
 
 
 @dataclass
@@ -307,53 +307,48 @@ class _Layout:
     tiles_y: int
 
 
-def _expand(counts: Tensor, total: int):
-    """``(owner, rank)`` [total]: ``counts[i]`` consecutive entries for each ``i``, with
-    ``rank`` counting 0, 1, ... within each owner's run."""
-    device = counts.device
-    owner = torch.repeat_interleave(torch.arange(counts.shape[0], device=device), counts,
-                                    output_size=total)
-    start = (torch.cumsum(counts, 0) - counts).index_select(0, owner)
-    return owner, torch.arange(total, device=device) - start
+def _expand(counts: Tensor, total: int, ramp: Tensor):
+    """``(owner, rank)`` [total] (int32): ``counts[i]`` consecutive entries for each ``i``,
+    with ``rank`` counting 0, 1, ... within each owner's run; ``ramp`` is 0, 1, 2, ..."""
+    owner = torch.repeat_interleave(counts, output_size=total)
+    start = (torch.cumsum(counts, 0, dtype=torch.int32) - counts).index_select(0, owner)
+    return owner, ramp[:total] - start
 
 
 def _layout(x0, x1, y0, y1, order: Tensor, n: int, width: int, height: int) -> _Layout:
-    """The instance lists of the boxes ``[x0, x1] x [y0, y1]`` of the Gaussians ``order``
-    (indices into the ``n`` Gaussians, in depth order)."""
+    """The instance lists of the boxes ``[x0, x1] x [y0, y1]`` (int32) of the Gaussians
+    ``order`` (indices into the ``n`` Gaussians, in depth order)."""
     device = x0.device
-    m = x0.shape[0]
     tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
+    ntiles = tiles_x * tiles_y
     tx0, ty0 = x0 // TILE, y0 // TILE
     empty = (x1 < x0) | (y1 < y0)
     ntx = (x1 // TILE - tx0 + 1).masked_fill_(empty, 0)
     nty = (y1 // TILE - ty0 + 1).masked_fill_(empty, 0)
-    # rows of tiles of each Gaussian, then the tiles of each row (no integer division)
     rows = int(nty.sum())
-    row_gid, row_rank = _expand(nty, rows)
+    total = int((ntx * nty).sum())
+    ramp = torch.arange(max(rows, total), dtype=torch.int32, device=device)
+    # the rows of tiles of each Gaussian, then the tiles of each row (no integer division)
+    row_gid, row_rank = _expand(nty, rows, ramp)
     row_base = (ty0.index_select(0, row_gid) + row_rank) * tiles_x + tx0.index_select(0, row_gid)
-    row_len = ntx.index_select(0, row_gid)
-    total = int(row_len.sum())
-    inst_row, inst_rank = _expand(row_len, total)
+    inst_row, inst_rank = _expand(ntx.index_select(0, row_gid), total, ramp)
     tile = row_base.index_select(0, inst_row) + inst_rank
-    gid = row_gid.index_select(0, inst_row)
-    # stable: the instances of a tile stay in depth order (gid is the depth rank)
-    tile, perm = torch.sort(tile.int(), stable=True)
+    # stable: the instances of a tile stay in depth order (Gaussian-major = depth order)
+    tile, perm = torch.sort(tile.short() if ntiles < 2**15 else tile, stable=True)
+    gid = order.index_select(0, row_gid.index_select(0, inst_row.index_select(0, perm)))
     tile = tile.long()
-    gid = gid.index_select(0, perm)
 
-    ntiles = tiles_x * tiles_y
     tcount = torch.bincount(tile, minlength=ntiles)
     nchunks = (tcount + CHUNK - 1) // CHUNK
     chunk_end = torch.cumsum(nchunks, 0)
     chunk_start = chunk_end - nchunks
     nc = int(chunk_end[-1])
-    tile_start = torch.cumsum(tcount, 0) - tcount
-    slot = ((chunk_start * CHUNK - tile_start).index_select(0, tile)
-            + torch.arange(total, device=device))
+    # slot of the k-th instance: its tile's first slot + its rank in the tile
+    slot = ((chunk_start * CHUNK - (torch.cumsum(tcount, 0) - tcount)).index_select(0, tile)
+            + ramp[:total])
     slot_gid = torch.full((nc * CHUNK,), n, dtype=torch.long, device=device)
-    slot_gid.index_copy_(0, slot, order.index_select(0, gid))
-    chunk_tile = torch.repeat_interleave(torch.arange(ntiles, device=device), nchunks,
-                                         output_size=nc)
+    slot_gid.index_copy_(0, slot, gid)
+    chunk_tile = torch.repeat_interleave(nchunks, output_size=nc)
     origin = torch.stack([chunk_tile % tiles_x, chunk_tile // tiles_x], 1) * TILE
     return _Layout(slot_gid, chunk_tile, chunk_start.index_select(0, chunk_tile),
                    chunk_end.index_select(0, chunk_tile) - 1, origin, tiles_x, tiles_y)
@@ -563,9 +558,12 @@ def _render_torch(cloud: GaussianCloud, camera: Camera, background: Tensor,
     opac = torch.sigmoid(cloud.opacity_logits)
 
     with torch.no_grad():
-        visible = torch.nonzero(proj.radii > 0)[:, 0]
-        visible = visible[opac.detach()[visible] >= ALPHA_MIN]
-        order = visible[torch.argsort(proj.depths.detach()[visible], stable=True)]
+        visible = torch.nonzero((proj.radii > 0) & (opac >= ALPHA_MIN))[:, 0]
+        # depths of visible Gaussians are > 0: their bit patterns sort as the values do,
+        # and an integer sort is faster
+        z = proj.depths.detach().index_select(0, visible)
+        key = z.view(torch.int32 if z.dtype == torch.float32 else torch.int64)
+        order = visible.index_select(0, torch.argsort(key, stable=True))
         layout = _layout(*_extents(proj, opac.detach(), order, width, height), order,
                          len(cloud), width, height)
 
