@@ -409,11 +409,17 @@ def _alpha(sp: Tensor, px: Tensor, py: Tensor):
     power.mul_(dx[:, None, :, :]).add_(qy[:, :, None, :])
     alpha = power.exp_().clamp_max_(ALPHA_MAX)
     alpha = alpha.view(u.shape[0], TILE * TILE, CHUNK)
-    # x if x > nextafter(ALPHA_MIN, 0) else 0: a single pass (``where`` is slow on CPU)
-    below = float(torch.nextafter(torch.tensor(ALPHA_MIN, dtype=alpha.dtype),
-                                  torch.tensor(0.0, dtype=alpha.dtype)))
-    torch.nn.functional.threshold_(alpha, below, 0.0)
+    # x if x >= ALPHA_MIN else 0: a single pass (``where`` is slow on CPU)
+    torch.nn.functional.threshold_(alpha, _below(ALPHA_MIN, alpha.dtype), 0.0)
     return alpha, dx, dy
+
+
+@functools.lru_cache(maxsize=16)
+def _below(value: float, dtype) -> float:
+    """The largest ``dtype`` number below ``value``: ``threshold(x, _below(v), 0)`` keeps
+    exactly the ``x >= v``."""
+    v = torch.tensor(value, dtype=dtype)
+    return float(torch.nextafter(v, torch.zeros_like(v)))
 
 
 @functools.lru_cache(maxsize=16)
@@ -452,13 +458,13 @@ def _weights(alpha: Tensor, layout: _Layout, save: bool):
     incl = torch.cumprod(om, -1)
     carry = torch.exp(_carry(torch.log(incl[:, :, -1]), layout.chunk_first)).to(alpha.dtype)
     incl.mul_(carry[:, :, None])
-    keep = torch.ge(incl, T_MIN, out=torch.empty_like(incl))  # 1.0 / 0.0, no bool casts
-    t_incl = incl.mul_(keep)
+    # the early stop: 0 where T_incl < T_MIN, in one pass (no bool masks: slow on CPU)
+    t_incl = torch.nn.functional.threshold_(incl, _below(T_MIN, incl.dtype), 0.0)
     if not save:
         return alpha.div_(om).mul_(t_incl), None
     ratio = alpha / om
     w = ratio * t_incl
-    live = torch.lt(alpha, ALPHA_MAX, out=keep)
+    live = torch.lt(alpha, ALPHA_MAX, out=om)  # 1.0 / 0.0, into om's buffer
     return w, (t_incl, ratio.mul_(live))
 
 
@@ -516,14 +522,13 @@ class _Composite(torch.autograd.Function):
         # d out / d alpha_i = T_i h_i - S_i / (1 - alpha_i) = (T_incl_i h_i - S_i) / (1 - alpha_i)
         # with S_i the sum of h_j w_j over the slots j behind i in the same pixel (0 once the
         # pixel has stopped, as T_incl_i is).
-        cs = torch.cumsum(h * w, -1)
+        cs = (h * w).cumsum_(-1)  # S_i = tail - cs_i
         total = cs[:, :, -1]
         acc = torch.cumsum(total.double(), 0)
-        behind = (acc.index_select(0, layout.chunk_last) - acc).to(h.dtype)  # the later chunks of the tile
-        tail = (total + behind)[:, :, None]  # before cs (which total views) changes
-        suffix = cs.neg_().add_(tail)
+        behind = (acc.index_select(0, layout.chunk_last) - acc).to(h.dtype)  # later chunks
+        tail = (total + behind)[:, :, None]
         # d loss / d power = d loss / d alpha * alpha (nothing where alpha is clamped or cut)
-        gp = h.mul_(t_incl).sub_(suffix).mul_(live_ratio)
+        gp = h.mul_(t_incl).add_(cs).sub_(tail).mul_(live_ratio)
         # the sums over each slot's pixels of gp times 1, dx, dy, dx^2, dy^2, dx dy, from
         # moments about the tile's centre (one batched product): dx = ex + cx, dy = ey + cy
         mom = torch.matmul(_moment_basis(gp.dtype, gp.device, TILE), gp)  # [C, 6, CHUNK]
