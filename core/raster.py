@@ -97,12 +97,13 @@ def render(
     background = torch.as_tensor(background).to(device=device, dtype=dtype).reshape(3)
 
     if backend == "auto":
-        backend = "gsplat" if _gsplat_usable(device) else "torch"
+        backend = "gsplat" if _gsplat_usable(device, dtype) else "torch"
     if backend == "torch":
         return _render_torch(cloud, camera, background, viewmat)
     if backend == "gsplat":
-        if not _gsplat_usable(device):
-            raise RuntimeError("backend='gsplat' needs the gsplat package and a CUDA cloud")
+        if not _gsplat_usable(device, dtype):
+            raise RuntimeError("backend='gsplat' needs the gsplat package and a float32 cloud "
+                               "on CUDA")
         return _render_gsplat(cloud, camera, background, viewmat)
     raise ValueError(f"unknown backend {backend!r}: expected 'auto', 'torch' or 'gsplat'")
 
@@ -592,8 +593,8 @@ def _render_torch(cloud: GaussianCloud, camera: Camera, background: Tensor,
 
 
 # --- gsplat backend ----------------------------------------------------------------------
-def _gsplat_usable(device: torch.device) -> bool:
-    if device.type != "cuda":
+def _gsplat_usable(device: torch.device, dtype: torch.dtype) -> bool:
+    if device.type != "cuda" or dtype != torch.float32:
         return False
     try:
         import gsplat  # noqa: F401
