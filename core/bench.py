@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import statistics
 import subprocess
@@ -40,6 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="numbers of Gaussians, e.g. '2000,10000' (default 2k,10k,30k,100k)")
     g.add_argument("--backend", default="torch", help="rasterizer backend (default torch)")
     g.add_argument("--device", default="cpu", help="device (default cpu)")
+    g.add_argument("--omp-passive", action="store_true",
+                   help="run the cases with OMP_WAIT_POLICY=PASSIVE (OpenMP threads sleep "
+                        "instead of spinning while they wait: far faster when other processes "
+                        "compete for the cores; needs the default subprocess per case)")
     g.add_argument("--in-process", action="store_true",
                    help="run every case in this process (faster); peak_rss_mb is then the "
                         "growth of this process's peak RSS during the case, 0 when an earlier "
@@ -129,11 +134,15 @@ def _time_case(size: int, count: int, runs: int, backend: str, device: str) -> d
     return case
 
 
-def _case_in_subprocess(size, count, runs, backend, device, threads) -> dict:
+def _case_in_subprocess(size, count, runs, backend, device, threads, omp_passive) -> dict:
     code = ("import json, sys, torch; torch.set_num_threads(%d); from core.bench import "
             "_time_case; print(json.dumps(_time_case(%d, %d, %d, %r, %r)))"
             % (threads, size, count, runs, backend, device))
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    env = dict(os.environ)
+    if omp_passive:
+        env["OMP_WAIT_POLICY"] = "PASSIVE"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"raster case {size}px x {count} failed:\n{proc.stderr}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -150,7 +159,7 @@ def bench_raster(args: argparse.Namespace) -> int:
                                                 - case["_rss_before_mb"]), 1)
             else:
                 case = _case_in_subprocess(size, count, args.runs, args.backend, args.device,
-                                           args.bench_threads)
+                                           args.bench_threads, args.omp_passive)
             before = case.pop("_rss_before_mb")
             baseline = before if baseline is None else min(baseline, before)
             cases.append(case)
@@ -162,7 +171,10 @@ def bench_raster(args: argparse.Namespace) -> int:
               "backend": args.backend, "device": args.device,
               "peak_rss": ("growth during the case, in-process" if args.in_process else
                            "peak RSS of a fresh process per case"),
-              "baseline_rss_mb": baseline}
+              "baseline_rss_mb": baseline,
+              "omp_wait_policy": ("PASSIVE" if args.omp_passive and not args.in_process
+                                  else os.environ.get("OMP_WAIT_POLICY", "default")),
+              "load_average_1min": round(os.getloadavg()[0], 2)}
     if args.json:
         print(json.dumps(result))
     return 0
