@@ -11,7 +11,8 @@ Modelled on gsplat's ``rasterization()``; the semantics are those of 3DGS (Kerbl
   ``[u, u+1) x [v, v+1)`` and has its centre at ``(u + 0.5, v + 0.5)`` (``core.camera``).
 * **Culling.** A Gaussian is dropped (``radii == 0``) when ``z <= NEAR_PLANE``, when its 2D
   covariance is degenerate, or when its ``radius = ceil(3 sqrt(lambda_max))`` box lies off
-  the image.
+  the image (``lambda_max = mid + sqrt(max(0.1, mid^2 - det))`` as in 3DGS). ``means2d``
+  of a culled Gaussian is finite but meaningless.
 * **Compositing.** ``alpha = min(0.99, sigmoid(opacity_logit) exp(-0.5 d^T Sigma2d^-1 d))``
   with ``d`` from the projected centre to the pixel centre; a Gaussian is composited into
   every pixel where ``alpha >= 1/255`` (the radius only culls, and is reported for
@@ -26,8 +27,18 @@ Everything is differentiable with respect to the cloud's parameters and ``viewma
 runs in the cloud's dtype (float32, or float64 for ``gradcheck``) on the cloud's device.
 
 Backends: ``"torch"`` is the pure PyTorch implementation (CPU or CUDA); ``"gsplat"`` calls
-``gsplat.rasterization`` (optional dependency, CUDA only); ``"auto"`` takes gsplat when it
-is importable and the cloud is on CUDA, else torch.
+``gsplat.rasterization`` (optional dependency, float32 on CUDA only; its footprint follows its
+16 px tiles, so it differs slightly); ``"auto"`` takes gsplat when it is importable and the
+cloud is float32 on CUDA, else torch.
+
+The torch backend (see "tiles" below) lists (4x4 tile, Gaussian) instances, sorts only that
+list, and composites dense blocks with hand-written backward passes for the projection and
+the compositing; renders without gradients take the same forward without saving anything.
+On a 2-core CPU it renders 128 px / 10k Gaussians forward + backward in about 20 ms of CPU
+time and 400 px / 30k forward in about 50 ms (``splatpose bench raster``). When other
+processes compete for the cores, OpenMP's default spin-waiting makes every multi-threaded
+torch operation stall (10-50x slower); run such processes with ``OMP_WAIT_POLICY=PASSIVE``
+(set before torch is imported) or one thread.
 
 Example::
 
@@ -40,7 +51,6 @@ Example::
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass
 
 import torch
@@ -55,8 +65,6 @@ ALPHA_MIN = 1.0 / 255.0  # pairs with a smaller alpha are skipped
 ALPHA_MAX = 0.99  # alpha is clamped to this
 T_MIN = 1e-4  # a pixel stops once its transmittance would fall below this
 FOV_CLAMP = 1.3  # x/z, y/z clamped to this times the half field of view in the Jacobian
-
-_LOG_T_MIN = math.log(T_MIN)
 
 
 @dataclass
@@ -275,9 +283,10 @@ class _ProjectFn(torch.autograd.Function):
 # The image is cut into TILE x TILE tiles. Each (tile, Gaussian) instance whose Gaussian's
 # alpha >= 1/255 ellipse may reach the tile is listed; instances are sorted by tile, then
 # depth. A tile's list is padded to whole chunks of CHUNK slots, and the compositing works
-# on dense [chunks, TILE * TILE, CHUNK] blocks: a cumulative sum along the slots within a
-# chunk, a carry of transmittance from chunk to chunk of the same tile, batched matrix
-# products for the sums. Only the instance list is sorted (not the pixels), no Python loop.
+# on dense [chunks, TILE * TILE, CHUNK] blocks: a cumulative product of (1 - alpha) along
+# the slots of a chunk, a carry of transmittance from chunk to chunk of the same tile (a
+# float64 cumulative sum of logs), batched matrix products for the sums. Only the instance
+# list is sorted (not the pixels); no Python loop but over cache-sized pieces of the blocks.
 TILE = 4
 CHUNK = 16
 _MAX_SLOT_PIXELS = 1 << 20  # slot x pixel elements per compositing call: cache-sized pieces

@@ -46,7 +46,7 @@ class RefineConfig:
     lr_decay_every: int = 100
     # lm
     levels: tuple[int, ...] = (32, 64, 128)  # longer image side per level, coarse to fine
-    iterations: tuple[int, ...] = (12, 8, 5)  # most LM iterations per level
+    iterations: tuple[int, ...] = (12, 8, 10)  # most LM iterations per level
     screen_iterations: int = 3  # per hypothesis at the coarsest level before choosing
     fd_step: float = 1e-3  # finite-difference step (radians / scene units)
     damping: float = 1e-3
