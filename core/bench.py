@@ -46,11 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "instead of spinning while they wait: far faster when other processes "
                         "compete for the cores; needs the default subprocess per case)")
     g.add_argument("--in-process", action="store_true",
-                   help="run every case in this process (faster); peak_rss_mb is then the "
-                        "growth of this process's peak RSS during the case, 0 when an earlier "
-                        "case peaked higher. By default each case runs in a fresh subprocess "
-                        "and peak_rss_mb is that process's peak RSS (interpreter and torch "
-                        "included, about 'baseline_rss_mb')")
+                   help="run every case in this process (faster; later cases reuse memory the "
+                        "allocator kept). By default each case runs in a fresh subprocess. "
+                        "peak_rss_mb: on Linux the peak resident memory of the process during "
+                        "the case alone (VmHWM reset through /proc/self/clear_refs before it; "
+                        "'baseline_rss_mb' is the resident memory before, interpreter and "
+                        "torch included); elsewhere the subprocess's whole peak, or in-process "
+                        "the growth of the peak during the case")
 
 
     from .bench_mad import add_mad_arguments
@@ -91,7 +93,32 @@ def raster_camera(size: int):
     return Camera.look_at(eye, [0.0, 0.0, 0.0], [0.0, -1.0, 0.0], math.radians(40), size, size)
 
 
+def _status_mb(field: str) -> float | None:
+    """``VmHWM`` (peak) or ``VmRSS`` (current) resident memory from /proc, in MB."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the kernel's peak-RSS mark (Linux: ``5`` to /proc/self/clear_refs)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def _peak_rss_mb() -> float:
+    hwm = _status_mb("VmHWM")
+    if hwm is not None:
+        return hwm
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / 1024.0 if sys.platform != "darwin" else rss / 2**20
 
@@ -126,11 +153,14 @@ def _time_case(size: int, count: int, runs: int, backend: str, device: str) -> d
             times.append(time.perf_counter() - t0)
         return round(1000 * statistics.median(times), 2)
 
-    rss0 = _peak_rss_mb()
+    # the peak over this case alone where Linux lets the mark be reset, else the process's
+    reset = _reset_peak_rss()
+    rss0 = _status_mb("VmRSS") if reset else _peak_rss_mb()
     case = {"width": size, "height": size, "gaussians": count,
             "forward_ms": median_ms(forward), "forward_backward_ms": median_ms(forward_backward)}
     case["peak_rss_mb"] = round(_peak_rss_mb(), 1)
     case["_rss_before_mb"] = round(rss0, 1)
+    case["_reset"] = reset
     return case
 
 
@@ -155,12 +185,14 @@ def bench_raster(args: argparse.Namespace) -> int:
         for count in args.counts:
             if args.in_process:
                 case = _time_case(size, count, args.runs, args.backend, args.device)
-                case["peak_rss_mb"] = round(max(0.0, case["peak_rss_mb"]
-                                                - case["_rss_before_mb"]), 1)
+                if not case["_reset"]:  # a monotone process peak: report the growth
+                    case["peak_rss_mb"] = round(max(0.0, case["peak_rss_mb"]
+                                                    - case["_rss_before_mb"]), 1)
             else:
                 case = _case_in_subprocess(size, count, args.runs, args.backend, args.device,
                                            args.bench_threads, args.omp_passive)
             before = case.pop("_rss_before_mb")
+            reset = case.pop("_reset")
             baseline = before if baseline is None else min(baseline, before)
             cases.append(case)
             if not args.json:
@@ -169,8 +201,10 @@ def bench_raster(args: argparse.Namespace) -> int:
                       f"  peak RSS {case['peak_rss_mb']:>8.1f} MB", flush=True)
     result = {"cases": cases, "threads": args.bench_threads, "runs": args.runs,
               "backend": args.backend, "device": args.device,
-              "peak_rss": ("growth during the case, in-process" if args.in_process else
-                           "peak RSS of a fresh process per case"),
+              "peak_rss": ("peak resident memory of the process during the case (Linux "
+                           "VmHWM, reset before the case), baseline included"
+                           if reset else "growth of the process's peak RSS during the case"
+                           if args.in_process else "peak RSS of a fresh process per case"),
               "baseline_rss_mb": baseline,
               "omp_wait_policy": ("PASSIVE" if args.omp_passive and not args.in_process
                                   else os.environ.get("OMP_WAIT_POLICY", "default")),
