@@ -246,12 +246,15 @@ class _ProjectFn(torch.autograd.Function):
         # T = JW RS
         g_jw = (g_t[:, None] * rs[None]).sum(2)  # [2, 3, N]
         g_rs = (jw[:, :, None] * g_t[:, None]).sum(0)  # [3, 3, N]
-        g_log_scales = ((g_rs * rq).sum(0) * scales).T
-        # R_ij = qh^T D_ij qh: d/dqh = 2 (sum_ij g_ij D_ij) qh, then the unit-sphere tangent
-        g_rq = (g_rs * scales[None]).reshape(9, -1)
-        m = (_quat_forms(dtype, x.device).T @ g_rq).view(4, 4, -1)
-        g_qh = 2.0 * (m * qh[None]).sum(1)
-        g_quats = ((g_qh - qh * (qh * g_qh).sum(0)) / qn).T
+        g_log_scales = g_quats = None  # not needed when only the pose is optimised
+        if ctx.needs_input_grad[1]:
+            g_log_scales = ((g_rs * rq).sum(0) * scales).T
+        if ctx.needs_input_grad[2]:
+            # R_ij = qh^T D_ij qh: d/dqh = 2 (sum_ij g_ij D_ij) qh, then the sphere's tangent
+            g_rq = (g_rs * scales[None]).reshape(9, -1)
+            m = (_quat_forms(dtype, x.device).T @ g_rq).view(4, 4, -1)
+            g_qh = 2.0 * (m * qh[None]).sum(1)
+            g_quats = ((g_qh - qh * (qh * g_qh).sum(0)) / qn).T
         # JW rows: fz W0 - fz tx W2 and gz W1 - gz ty W2
         a0 = rot_w @ g_jw[0]  # rows: W0 . g, W1 . g, W2 . g   [3, N]
         a1 = rot_w @ g_jw[1]

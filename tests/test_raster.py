@@ -163,6 +163,22 @@ def test_projection_gradcheck_with_clamped_and_culled_gaussians():
     assert torch.autograd.gradcheck(f, inputs)
 
 
+def test_pose_only_gradient_matches_full_gradient():
+    cam = _camera(40, 30)
+    cloud = _random_cloud(100, seed=8, spread=0.6)
+
+    def pose_grad(cl):
+        xi = torch.zeros(6, requires_grad=True)
+        out = render(cl, cam, viewmat=cam.world_to_cam @ se3_exp(xi))
+        (out.image.square().sum() + out.depth.sum()).backward()
+        return xi.grad
+
+    only = pose_grad(cloud)
+    full = pose_grad(cloud.map(lambda t: t.clone().requires_grad_()))
+    assert only.abs().sum() > 0
+    assert torch.allclose(only, full, rtol=1e-5, atol=1e-5)
+
+
 def test_viewmat_equals_transformed_cloud():
     cam = _camera(40, 30)
     cloud = _random_cloud(200, seed=2, spread=0.6)
