@@ -482,7 +482,7 @@ def _weights(alpha: Tensor, layout: _Layout, save: bool):
 
 
 def _forward_blocks(params: Tensor, layout: _Layout, save: bool):
-    """Per-chunk sums ``[C, P, 5]`` of ``w (r, g, b, 1, z)``, and what backward needs."""
+    """Per-chunk sums ``[C, 5, P]`` of ``w (r, g, b, 1, z)``, and what backward needs."""
     sp = _slots(params, layout)
     px, py = _offsets(layout, params.dtype)
     alpha, dx, dy = _alpha(sp, px, py)
