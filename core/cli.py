@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
-
-import torch
 
 # subcommand -> (module that defines ``add_arguments(parser)`` and ``run(args)``, help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -33,12 +32,18 @@ def main(argv: list[str] | None = None) -> int:
                         help="torch intra-op threads (default: torch's choice)")
     sub = parser.add_subparsers(dest="command", required=True)
     chosen = next((a for a in argv if a in COMMANDS), None)
+    if chosen in ("serve", "demo"):
+        # training workers and detections share the cores: OpenMP's default spin-waiting
+        # then stalls every multi-threaded torch op (set before torch is imported)
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
         if name == chosen:  # import only the command that runs
             importlib.import_module(module).add_arguments(p)
     args = parser.parse_args(argv)
     if args.threads:
+        import torch
+
         torch.set_num_threads(args.threads)
     return int(importlib.import_module(COMMANDS[args.command][0]).run(args) or 0)
 

@@ -51,6 +51,8 @@ class RefineConfig:
     fd_step: float = 1e-3  # finite-difference step (radians / scene units)
     damping: float = 1e-3
     tolerance: float = 1e-5  # stop a level when the step is below this
+    max_trials: int = 4  # damping increases per LM iteration before giving up
+    max_renders: int = 320  # budget per query: bounds the latency of hard queries
     blur_sigma: tuple[float, ...] = (1.0, 0.8, 0.5)  # pixels, per level
 
     def __post_init__(self) -> None:
@@ -172,12 +174,14 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
     h = config.fd_step
     converged = False
     for _ in range(max_iter):
+        if state.get("renders", 0) + level.renders + 6 + config.max_trials > config.max_renders:
+            break  # out of budget: keep the best pose so far
         cols = [(level.residual(w2c @ se3_exp(h * eye6[k].to(T.dtype)) @ T) - r) / h for k in range(6)]
         J = torch.stack(cols, 1).double()  # [P, 6]
         JtJ = J.T @ J
         Jtr = J.T @ r.double()
         improved = False
-        for _ in range(6):  # raise the damping until a step lowers the cost
+        for _ in range(config.max_trials):  # raise the damping until a step lowers the cost
             A = JtJ + lam * torch.diag(JtJ.diagonal().clamp_min(1e-12))
             delta = -torch.linalg.solve(A, Jtr)
             T_new = se3_exp(delta.to(T.dtype)) @ T
@@ -222,6 +226,7 @@ def _refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgro
         eye = torch.eye(4, device=cloud.device, dtype=cam.world_to_cam.dtype)
         state: dict = {}
         n = config.screen_iterations if len(starts) > 1 else iters0
+        state["renders"] = renders
         T, cost, conv = _lm_iterations(level, cam.world_to_cam, eye, config, n, state)
         renders += level.renders
         candidates.append((cost, i, T, state, conv))
@@ -235,6 +240,7 @@ def _refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgro
         if left <= 0:
             continue
         level = _Level(cloud, cam, query, side, sigma, background)
+        state["renders"] = renders
         T, cost, converged = _lm_iterations(level, w2c, T, config, left, state)
         renders += level.renders
     final = w2c @ T
