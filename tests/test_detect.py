@@ -7,7 +7,8 @@ from core.model import ProductModel
 
 def test_calibration_threshold_is_above_the_held_out_scores(tiny_model):
     cal = ProductModel.load(tiny_model).metadata["calibration"]
-    assert cal["image_threshold"] > max(cal["scores"])
+    inliers = sorted(cal["scores"])[: len(cal["scores"]) - cal["outliers"]]
+    assert cal["image_threshold"] > max(inliers) and cal["outliers"] <= 1
     assert cal["pixel_threshold"] > 0
     assert cal["views"] == len(ProductModel.load(tiny_model).holdout_views)
 
@@ -53,6 +54,14 @@ def test_bad_query_images_are_rejected(tiny_model):
         det.detect(torch.rand(3, 40, 80))
     with pytest.raises(ValueError):
         det.detect_bytes(b"not an image")
+
+
+def test_robust_threshold_ignores_one_failed_view():
+    from core.calibrate import robust_threshold
+
+    scores = [10.0, 11.0, 12.0, 9.0, 10.5, 11.5, 500.0]
+    thr = robust_threshold(scores)
+    assert 12.0 < thr < 30.0
 
 
 def test_normalize_score():
