@@ -39,6 +39,8 @@ def build_model(views: list[View], config: TrainConfig | None = None, *,
             "initial_psnr": result.initial_psnr,
             "holdout_psnr": result.holdout_psnr,
             "holdout_ssim": result.holdout_ssim,
+            "densify_added": result.added,
+            "densify_pruned": result.pruned,
             "history": result.history,
         },
     }

@@ -118,6 +118,8 @@ class TrainResult:
     seconds: float
     iterations: int
     history: list[dict]
+    added: int = 0  # Gaussians added by densification (clones and split pieces)
+    pruned: int = 0  # Gaussians removed (pruned, split originals, invisible at the end)
 
 
 def split_holdout(views: list[View], every: int) -> tuple[list[View], list[View]]:
@@ -298,10 +300,11 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
                                    elapsed / step * (config.iterations - step)))
 
     final = GaussianCloud(**{k: p.detach() for k, p in params.items()})
-    final = _drop_invisible(final)
-    p, s = evaluate(final, holdout, background) if holdout else (None, None)
-    return TrainResult(final, train_views, holdout, p, s, initial_psnr,
-                       time.perf_counter() - start, config.iterations, history)
+    alive = _drop_invisible(final)
+    p, s = evaluate(alive, holdout, background) if holdout else (None, None)
+    return TrainResult(alive, train_views, holdout, p, s, initial_psnr,
+                       time.perf_counter() - start, config.iterations, history,
+                       strategy.added, strategy.pruned + len(final) - len(alive))
 
 
 def _drop_invisible(cloud: GaussianCloud) -> GaussianCloud:

@@ -1,7 +1,12 @@
+import os
 from pathlib import Path
 
-import pytest
-import torch
+# Service tests train in worker processes while detecting: with OpenMP's default spinning
+# the two stall each other (set before torch is imported).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 LEGO = SHARED / "data" / "nerf_synthetic" / "lego"
@@ -33,9 +38,9 @@ def tiny_train_config(**overrides):
     from core.densify import DensifyConfig
     from core.train import TrainConfig
 
-    cfg = TrainConfig(iterations=400, size=TINY_SIZE, init_points=2500, hull_grid=48,
-                      eval_every=200, max_gaussians=8000, holdout_every=20,
-                      densify=DensifyConfig(start=100, stop=350, every=50, reset_every=10_000,
+    cfg = TrainConfig(iterations=1200, size=TINY_SIZE, init_points=2500, hull_grid=48,
+                      eval_every=400, max_gaussians=8000, holdout_every=20,
+                      densify=DensifyConfig(start=100, stop=900, every=100, reset_every=10_000,
                                             max_gaussians=8000))
     return cfg.with_overrides(**overrides)
 

@@ -31,10 +31,11 @@ def test_training_improves_and_densifies(tiny_class):
     seen = []
     result = train_cloud(views, tiny_train_config(), progress=seen.append)
     assert result.holdout_psnr > result.initial_psnr + 4  # well above the initial render
-    assert result.holdout_psnr > 20
-    assert seen and seen[-1].iteration == 400 and seen[-1].eta_s == 0
+    assert result.holdout_psnr > 24
+    assert seen and seen[-1].iteration == 1200 and seen[-1].eta_s == 0
     assert any(p.gaussians > 2500 for p in seen)  # densification added Gaussians
-    assert result.history[-1]["gaussians"] < max(p.gaussians for p in seen)  # and pruned
+    assert result.added > 0 and result.pruned > 0  # densification both adds and prunes
+    assert len(result.cloud) == 2500 + result.added - result.pruned
 
 
 def test_cancel_stops_training(tiny_class):
