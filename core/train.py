@@ -34,7 +34,7 @@ class TrainConfig:
 
     iterations: int = 3000
     size: int = 128  # working resolution (longer side), views are resized to it
-    max_gaussians: int = 30_000
+    max_gaussians: int = 15_000
     init_points: int = 6000
     hull_grid: int = 64
     lr_means: float = 1.6e-4
@@ -51,9 +51,11 @@ class TrainConfig:
 
     @staticmethod
     def cpu(**overrides) -> "TrainConfig":
-        """Fits in minutes on 2 CPU cores at 128 px."""
+        """Fits in minutes on 2 CPU cores at 128 px (lego, 100 views: 242 s, 29.2 dB on
+        its 200 test views; a 30k cap gave 30.2 dB in 347 s and made
+        every later render, so pose search, twice as slow)."""
         cfg = TrainConfig(densify=DensifyConfig(start=200, stop=2200, every=100,
-                                                reset_every=1000, max_gaussians=30_000))
+                                                reset_every=1000, max_gaussians=15_000))
         return cfg.with_overrides(**overrides)
 
     @staticmethod
