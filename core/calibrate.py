@@ -69,9 +69,5 @@ def calibrate(detector, views: list[View], *, margin: float = 0.1,
         "score_min": min(scores),
         "score_max": max(scores),
     }
-    detector.model.metadata["calibration"] = cal
-    detector.image_threshold = cal["image_threshold"]
-    detector.pixel_threshold = cal["pixel_threshold"]
-    detector.sensitivity = 0.5
-    detector._score_range = (cal["score_min"], cal["score_max"])
+    detector.apply_calibration(cal)
     return cal

@@ -88,7 +88,13 @@ class Detector:
         self.background = torch.ones(3, device=self.device)
         cam = model.train_views[0].camera
         self.working_size = (cam.width, cam.height)
-        cal = model.metadata.get("calibration", {})
+        self.apply_calibration(model.metadata.get("calibration", {}))
+
+    def apply_calibration(self, cal: dict) -> None:
+        """Use the calibration metadata ``cal`` (``core.calibrate``; ``{}``: uncalibrated)
+        and store it in the model's metadata."""
+        if cal:
+            self.model.metadata["calibration"] = cal
         self.image_threshold = cal.get("image_threshold")
         self.pixel_threshold = cal.get("pixel_threshold")
         self.sensitivity = float(cal.get("sensitivity", 0.5))
