@@ -6,7 +6,9 @@ from core.camera import Camera
 from core.detect import Detector
 from core.gaussians import GaussianCloud
 from core.raster import render
-from core.refine import RefineConfig, refine
+import pytest
+
+from core.refine import RefineConfig, _Level, refine
 from core.se3 import pose_errors, se3_exp
 
 
@@ -18,7 +20,8 @@ def blob_scene(n=1500, seed=0):
     return GaussianCloud.from_points(pts, torch.rand(n, 3, generator=g), 0.05, opacity=0.8)
 
 
-def test_lm_refinement_recovers_a_small_perturbation():
+@pytest.mark.parametrize("jacobians", [("flow", "fd"), ("flow", "flow"), ("fd", "fd")])
+def test_lm_refinement_recovers_a_small_perturbation(jacobians):
     torch.manual_seed(0)
     cloud = blob_scene()
     start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
@@ -26,7 +29,8 @@ def test_lm_refinement_recovers_a_small_perturbation():
     with torch.no_grad():
         query = render(cloud, start.with_pose(truth)).image
     before = pose_errors(start.cam_to_world, torch.linalg.inv(truth))
-    config = RefineConfig(levels=(24, 48), iterations=(10, 6), blur_sigma=(1.0, 0.5))
+    config = RefineConfig(levels=(24, 48), iterations=(10, 6), blur_sigma=(1.0, 0.5),
+                          jacobians=jacobians)
     res = refine(cloud, [start], query, config)
     rot, trans = pose_errors(res.cam_to_world, torch.linalg.inv(truth))
     assert before[0] > 0.05
@@ -41,8 +45,35 @@ def test_lm_picks_the_better_hypothesis():
     with torch.no_grad():
         query = render(cloud, good).image
     res = refine(cloud, [bad, good], query, RefineConfig(levels=(16, 32), iterations=(6, 3),
-                                                         blur_sigma=(1.0, 0.5)))
+                                                         blur_sigma=(1.0, 0.5),
+                                                         jacobians=("flow", "fd")))
     assert res.hypothesis == 1
+
+
+def test_flow_jacobian_agrees_with_finite_differences():
+    cloud = blob_scene(seed=3)
+    cam = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    with torch.no_grad():
+        query = render(cloud, cam).image
+        level = _Level(cloud, cam, query, 48, 1.0, torch.ones(3))
+        w2c = level.camera.world_to_cam
+        T = se3_exp(torch.tensor([0.01, -0.02, 0.01, 0.02, 0.01, -0.03]))
+        r, J = level.linearize(w2c @ T, w2c)
+        h = 1e-3
+        for k in range(6):
+            step = torch.zeros(6)
+            step[k] = h
+            fd = (level.residual(w2c @ se3_exp(step) @ T) - r) / h
+            cos = torch.nn.functional.cosine_similarity(J[:, k], fd, 0)
+            assert cos > 0.8, (k, float(cos))
+            assert 0.5 < float(J[:, k].norm() / fd.norm()) < 1.5
+
+
+def test_refine_config_checks_its_levels():
+    with pytest.raises(ValueError, match="one entry per level"):
+        RefineConfig(levels=(16, 32), iterations=(6, 3), blur_sigma=(1.0, 0.5))
+    with pytest.raises(ValueError, match="unknown Jacobian"):
+        RefineConfig(levels=(16,), iterations=(6,), blur_sigma=(1.0,), jacobians=("ad",))
 
 
 def test_paper_refinement_reduces_the_loss():
@@ -74,3 +105,14 @@ def test_detector_pose_on_a_held_out_view(tiny_model):
     rot, trans = pose_errors(pose.cam_to_world, view.camera.cam_to_world)
     assert rot < 0.05 and trans < 0.15, (rot, trans)
     assert set(timings) == {"coarse", "refine"}
+
+
+def test_levels_are_clamped_to_the_query_size():
+    from core.refine import _levels_for
+
+    config = RefineConfig()
+    assert [lv[0] for lv in _levels_for(config, 128)] == [32, 64, 128, 128]
+    small = _levels_for(config, 48)
+    assert [lv[0] for lv in small] == [32, 48]
+    assert sum(lv[1] for lv in small) == sum(config.iterations)
+    assert small[-1][3] == "fd"  # the finest level's Jacobian and blur are kept
