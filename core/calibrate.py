@@ -40,6 +40,7 @@ def calibrate(detector, views: list[View], *, margin: float = 0.1,
     weights and thresholds; returns the ``calibration`` metadata (also applied)."""
     if not views:
         raise ValueError("calibration needs at least one defect-free view")
+    detector.feature_distance = detector.config.feature_distance  # thresholds depend on it
     terms = []
     for v in views:
         query = detector._working_image(v.image)
@@ -59,9 +60,11 @@ def calibrate(detector, views: list[View], *, margin: float = 0.1,
         "pixel_threshold": (1 + margin) * float(torch.quantile(pixels, pixel_quantile)),
         "sensitivity": 0.5,
         "term_weights": detector.term_weights,
+        "feature_distance": detector.feature_distance,
         "statistic": f"image: median + {z} x 1.4826 x MAD of held-out scores; pixel: "
                      f"(1+{margin}) x {pixel_quantile} quantile of the map values of held-out "
-                     f"views below the image threshold; terms weighted by 1 / held-out mean",
+                     f"views below the image threshold; terms weighted by 1 / held-out mean; "
+                     f"{detector.feature_distance} feature distance",
         "outliers": len(maps) - len(inliers),
         "margin": margin,
         "views": len(views),

@@ -33,6 +33,9 @@ class DetectConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     score_size: int = 224
     blur_sigma: float = 4.0
+    # per-layer feature comparison ("cosine" | "l2", core.score); a calibration records the
+    # one its thresholds were derived with, and a calibrated detector uses that one
+    feature_distance: str = "cosine"
     min_side: int = 16  # smaller query images are rejected
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
@@ -98,6 +101,9 @@ class Detector:
         self.image_threshold = cal.get("image_threshold")
         self.pixel_threshold = cal.get("pixel_threshold")
         self.sensitivity = float(cal.get("sensitivity", 0.5))
+        # calibrations from before the option existed were made with the paper's l2
+        self.feature_distance = (cal.get("feature_distance", "l2") if cal
+                                 else self.config.feature_distance)
         self._score_range = (cal.get("score_min", 0.0), cal.get("score_max", 0.0))
         # weights of the map's terms (RGB, then each feature layer); None: the paper's 1s
         self.term_weights: list[float] | None = cal.get("term_weights")
@@ -131,6 +137,7 @@ class Detector:
         if sensitivity is not None and not 0.0 <= sensitivity <= 1.0:
             raise ValueError(f"sensitivity must lie in [0, 1], got {sensitivity}")
         cal = self.model.metadata.setdefault("calibration", {})
+        cal.setdefault("feature_distance", self.feature_distance)
         if image_threshold is not None:
             self.image_threshold = cal["image_threshold"] = float(image_threshold)
         if pixel_threshold is not None:
@@ -169,7 +176,8 @@ class Detector:
         render at ``pose``, and that render ``[3, h, w]``."""
         cam = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
         rendered = render(self.cloud, cam.to(self.device), self.background).image.clamp(0, 1)
-        return error_terms(query, rendered, self.extractor, size=self.config.score_size), rendered
+        return error_terms(query, rendered, self.extractor, size=self.config.score_size,
+                           feature_distance=self.feature_distance), rendered
 
     def combine(self, terms: Tensor) -> Tensor:
         """Anomaly map ``[S, S]`` from the terms, with the calibrated weights."""
@@ -214,7 +222,8 @@ class Detector:
         sims = self.coarse.descriptors @ self.extractor.global_descriptor(query[None]).cpu()[0]
         nearest = self.model.train_views[int(sims.argmax())].image.to(self.device)
         amap = self.combine(error_terms(query, nearest, self.extractor,
-                                        size=self.config.score_size))
+                                        size=self.config.score_size,
+                                        feature_distance=self.feature_distance))
         return float(amap.max()), resize_map(amap, (h, w)).cpu()
 
     def detect_bytes(self, data: bytes) -> DetectionResult:

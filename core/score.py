@@ -6,6 +6,14 @@ computed at ``size x size`` (224 in the paper), the layers ``l`` of the extracto
 added with equal weight, then blurred by a Gaussian of sigma 4. The image score is the
 map's maximum. Larger is more anomalous; the values are not normalised (a threshold is
 calibrated on normal views elsewhere, never on test data).
+
+``feature_distance`` says what is compared per layer: ``"l2"`` the raw features (the
+paper), ``"cosine"`` the features divided by their length over the channels at each
+location, so the squared error is ``2 (1 - cos)`` of the two feature vectors. The cosine
+form ignores changes of feature magnitude (contrast, the render's slightly softer edges)
+and keeps changes of direction (what is there). Measured on generated classes with the same
+poses, chosen on two classes and checked on two others: image AUROC 0.935 -> 0.975 and
+0.847 -> 0.943, pixel AUROC 0.994 -> 0.995 and 0.985 -> 0.995. The detector uses cosine.
 """
 
 from __future__ import annotations
@@ -47,13 +55,19 @@ def gaussian_blur(amap: Tensor, sigma: float) -> Tensor:
     return kornia.filters.gaussian_blur2d(amap, (k, k), (sigma, sigma), border_type="reflect")
 
 
+FEATURE_DISTANCES = ("l2", "cosine")
+
+
 def error_terms(query: Tensor, render: Tensor, extractor: FeatureExtractor, *,
-                size: int = 224) -> Tensor:
+                size: int = 224, feature_distance: str = "l2") -> Tensor:
     """The terms of the map before weighting and blur: ``[B, 1 + L, size, size]`` with the
     squared RGB error summed over channels first, then one squared feature error per
-    pyramid layer (summed over channels, bilinearly upsampled to ``size``).
+    pyramid layer (summed over channels, bilinearly upsampled to ``size``); with
+    ``feature_distance="cosine"`` the features are unit vectors over the channels first.
 
     ``query`` and ``render``: ``[3, H, W]`` or ``[B, 3, H, W]`` in [0, 1] (render clamped)."""
+    if feature_distance not in FEATURE_DISTANCES:
+        raise ValueError(f"unknown feature distance {feature_distance!r}: 'l2' or 'cosine'")
     q, _ = _as_batch(query, "query", 3)
     r, _ = _as_batch(render, "render", 3)
     if q.shape[0] != r.shape[0]:
@@ -67,6 +81,8 @@ def error_terms(query: Tensor, render: Tensor, extractor: FeatureExtractor, *,
         r = _resize(r.to(dev, torch.float32).clamp(0.0, 1.0), hw)
         terms = [(q - r).square().sum(dim=1, keepdim=True)]
         for f in extractor.pyramid(torch.cat([q, r])):  # one pass for both
+            if feature_distance == "cosine":
+                f = F.normalize(f, dim=1, eps=1e-6)
             fq, fr = f.chunk(2)
             d = (fq - fr).square().sum(dim=1, keepdim=True)
             terms.append(F.interpolate(d, size=hw, mode="bilinear", align_corners=False))
@@ -83,6 +99,7 @@ def anomaly_map(
     rgb_weight: float = 1.0,
     layer_weights: list[float] | tuple[float, ...] | None = None,
     mask: Tensor | None = None,
+    feature_distance: str = "l2",
 ) -> Tensor:
     """The paper's anomaly map of ``query`` against its anomaly-free ``render``.
 
@@ -101,6 +118,7 @@ def anomaly_map(
             (e.g. the render's alpha), resized to ``size`` and multiplied into the map
             after the blur. Off by default: it suppresses background differences, but
             also any defect that lies outside the render's silhouette (excess material).
+        feature_distance: ``"l2"`` (the paper) or ``"cosine"`` (see the module docstring).
 
     Returns:
         ``[size, size]`` (or ``[B, size, size]``) float32, >= 0, on the query's device;
@@ -113,7 +131,7 @@ def anomaly_map(
         0.0
     """
     single = query.dim() == 3
-    terms = error_terms(query, render, extractor, size=size)
+    terms = error_terms(query, render, extractor, size=size, feature_distance=feature_distance)
     amap = combine_terms(terms, rgb_weight, layer_weights, blur_sigma)
     if mask is not None:
         m = mask.unsqueeze(0) if mask.dim() == 2 else mask

@@ -11,6 +11,16 @@ def test_calibration_threshold_is_above_the_held_out_scores(tiny_model):
     assert cal["image_threshold"] > max(inliers) and cal["outliers"] <= 1
     assert cal["pixel_threshold"] > 0
     assert cal["views"] == len(ProductModel.load(tiny_model).holdout_views)
+    assert cal["feature_distance"] == "cosine"
+
+
+def test_a_calibration_keeps_its_feature_distance(tiny_model):
+    model = ProductModel.load(tiny_model)
+    assert Detector(model).feature_distance == "cosine"
+    old = dict(model.metadata["calibration"])
+    del old["feature_distance"]  # calibrated before the option existed: the paper's l2
+    model.metadata["calibration"] = old
+    assert Detector(model).feature_distance == "l2"
 
 
 def test_an_obvious_defect_scores_above_every_good_image(tiny_model, tiny_class):

@@ -66,6 +66,26 @@ def test_map_is_the_sum_of_rgb_and_feature_terms(fx):
     assert torch.allclose(blurred, gaussian_blur(a1[None, None], 4.0)[0, 0], atol=1e-4)
 
 
+def test_cosine_distance_compares_unit_features(fx):
+    q, r = _image(2), _image(3)
+    kw = dict(blur_sigma=None, size=96, rgb_weight=0.0)
+    cos = anomaly_map(q, r, fx, feature_distance="cosine", **kw)
+    feats = fx.pyramid(torch.stack([F.interpolate(x[None], size=96, mode="bilinear",
+                                                  antialias=True)[0] for x in (q, r)]))
+    by_hand = sum(F.interpolate(2 * (1 - F.cosine_similarity(f[0:1], f[1:2], dim=1))[:, None],
+                                size=96, mode="bilinear", align_corners=False)[0, 0]
+                  for f in feats)
+    assert torch.allclose(cos, by_hand, atol=1e-4)
+    assert float(cos.max()) <= 4 * len(feats) + 1e-4  # |a - b|^2 <= 4 for unit vectors
+    # a change of contrast alone barely moves cosine, but moves l2 a lot
+    dim = 0.5 + 0.8 * (q - 0.5)
+    l2 = anomaly_map(q, dim, fx, **kw).mean() / anomaly_map(q, r, fx, **kw).mean()
+    c = anomaly_map(q, dim, fx, feature_distance="cosine", **kw).mean() / cos.mean()
+    assert c < l2
+    with pytest.raises(ValueError, match="feature distance"):
+        anomaly_map(q, r, fx, feature_distance="l1")
+
+
 def test_batched_equals_single(fx):
     q = torch.stack([_image(4), _image(5)])
     r = torch.stack([_image(6), _image(4)])
