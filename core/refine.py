@@ -20,8 +20,8 @@ Methods:
   optimum is the residual's own). The default takes flow at 32 and 64 px and finite
   differences at the working size (128 px: first on images blurred by 0.5 px, then
   unblurred): on lego that is more accurate than finite differences throughout (mean
-  translation error 0.0094 vs 0.0097) with 90 renders instead of 199. Several hypotheses are refined briefly at the
-  coarsest level and the best one is continued.
+  translation error 0.0094 vs 0.0097) with 90 renders instead of 199. Several hypotheses
+  are refined briefly at the coarsest level and the best one is continued.
 
 Every render is counted (``PoseResult.renders``).
 """
@@ -228,7 +228,9 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
                    state: dict, jacobian: str) -> tuple[Tensor, float, bool]:
     """Up to ``max_iter`` LM steps from ``T``; returns (T, cost, converged).
 
-    ``jacobian="flow"`` linearises at each render (no extra renders); ``"fd"`` takes one-sided
+    ``jacobian="flow"`` linearises at each render (no extra renders) and falls back to
+    finite differences for one iteration when its step finds no descent (measured: it
+    otherwise stopped 3-5 deg off on two generated queries); ``"fd"`` takes one-sided
     finite differences around each accepted pose (6 renders)."""
     flow = jacobian == "flow"
     lam = state.get("lambda", config.damping)
@@ -239,9 +241,10 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
     cost = float(r.pow(2).mean())
     eye6 = torch.eye(6, dtype=torch.float64, device=r.device)
     h = config.fd_step
-    extra = 0 if flow else 6
     converged = False
+    exact = not flow  # whether J is the finite-difference one
     for _ in range(max_iter):
+        extra = 6 if J is None else 0  # renders for a finite-difference Jacobian
         if state.get("renders", 0) + level.renders + extra + config.max_trials > config.max_renders:
             break  # out of budget: keep the best pose so far
         if J is None:
@@ -265,8 +268,13 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
                 lam = max(lam / 3, 1e-7)
                 rel = (cost - cost_new) / max(cost, 1e-12)
                 T, r, J, cost = T_new, r_new, J_new, cost_new
+                exact = not flow
                 break
             lam *= 4
+        if not improved and not exact:
+            # the flow Jacobian found no descent: retry with the exact one before stopping
+            J, exact, lam = None, True, state.get("lambda", config.damping)
+            continue
         if not improved or float(delta.norm()) < config.tolerance or rel < config.min_decrease:
             converged = True
             break
