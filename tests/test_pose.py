@@ -38,6 +38,25 @@ def test_lm_refinement_recovers_a_small_perturbation(jacobians):
     assert res.renders > 0 and res.loss < 0.01
 
 
+def test_a_failing_flow_jacobian_falls_back_to_finite_differences(monkeypatch):
+    cloud = blob_scene()
+    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 32, 32)
+    truth = se3_exp(torch.tensor([0.03, -0.02, 0.03, 0.05, -0.03, 0.04])) @ start.world_to_cam
+    with torch.no_grad():
+        query = render(cloud, start.with_pose(truth)).image
+    linearize = _Level.linearize
+
+    def uphill(self, viewmat, base):  # a flow Jacobian whose steps never descend
+        r, J = linearize(self, viewmat, base)
+        return r, -J
+
+    monkeypatch.setattr(_Level, "linearize", uphill)
+    config = RefineConfig(levels=(32,), iterations=(12,), blur_sigma=(1.0,), jacobians=("flow",))
+    res = refine(cloud, [start], query, config)
+    rot, trans = pose_errors(res.cam_to_world, torch.linalg.inv(truth))
+    assert rot < 5e-3 and trans < 2e-2, (rot, trans)
+
+
 def test_lm_picks_the_better_hypothesis():
     cloud = blob_scene(seed=1)
     good = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 32, 32)
