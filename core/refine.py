@@ -38,7 +38,7 @@ from torch import Tensor
 from .camera import Camera
 from .gaussians import GaussianCloud
 from .loss import photometric_loss
-from .raster import render
+from .raster import RenderOutput, render
 from .se3 import rotation_to_quaternion, screw_to_matrix, se3_exp, invert_rigid
 
 
@@ -174,13 +174,19 @@ class _Level:
         k = 2 * int(3 * self.sigma) + 1
         return gaussian_blur2d(img[None], (k, k), (self.sigma, self.sigma))[0]
 
-    def residual(self, viewmat: Tensor) -> Tensor:
+    def evaluate(self, viewmat: Tensor) -> tuple[Tensor, RenderOutput]:
+        """Residual ``[P]`` (blurred render minus blurred query) of one render at ``viewmat``,
+        and that render."""
         self.renders += 1
-        img = render(self.cloud, self.camera, self.background, viewmat=viewmat).image
-        return self._blur(img).reshape(-1) - self.target
+        out = render(self.cloud, self.camera, self.background, viewmat=viewmat)
+        return self._blur(out.image).reshape(-1) - self.target, out
 
-    def linearize(self, viewmat: Tensor, base: Tensor) -> tuple[Tensor, Tensor]:
-        """Residual ``[P]`` and its flow Jacobian ``[P, 6]`` from one render at ``viewmat``.
+    def residual(self, viewmat: Tensor) -> Tensor:
+        return self.evaluate(viewmat)[0]
+
+    def flow_jacobian(self, r: Tensor, out: RenderOutput, base: Tensor) -> Tensor:
+        """Flow Jacobian ``[P, 6]`` of the residual ``r`` of the render ``out`` (from
+        :meth:`evaluate`), without another render.
 
         The perturbation is ``viewmat = base @ exp(delta) @ T`` (``base`` the starting
         world-to-camera). Each pixel's surface point ``X`` (back-projected with the render's
@@ -189,10 +195,7 @@ class _Level:
         ``-grad(I) . d u`` (brightness constancy). Pixels with no surface nearby (blurred
         alpha below 1 %) get zero rows.
         """
-        self.renders += 1
-        out = render(self.cloud, self.camera, self.background, viewmat=viewmat)
-        img = self._blur(out.image)
-        r = img.reshape(-1) - self.target
+        img = (r + self.target).view(3, *out.image.shape[-2:])  # the blurred render
         ad = self._blur(torch.cat([out.alpha, out.depth]))
         alpha, z = ad[0], ad[1] / ad[0].clamp_min(1e-6)
         valid = alpha > 0.01
@@ -220,7 +223,7 @@ class _Level:
         grad = spatial_gradient(img[None], mode="diff")[0]  # [3, 2, H, W]: d/du, d/dv
         jac = -(grad[:, 0, None] * du[None] + grad[:, 1, None] * dv[None])  # [3, 6, H, W]
         jac = jac * valid
-        return r, jac.permute(0, 2, 3, 1).reshape(-1, 6)
+        return jac.permute(0, 2, 3, 1).reshape(-1, 6)
 
 
 @torch.no_grad()
@@ -228,16 +231,14 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
                    state: dict, jacobian: str) -> tuple[Tensor, float, bool]:
     """Up to ``max_iter`` LM steps from ``T``; returns (T, cost, converged).
 
-    ``jacobian="flow"`` linearises at each render (no extra renders) and falls back to
+    ``jacobian="flow"`` linearises at each accepted pose (no extra renders) and falls back to
     finite differences for one iteration when its step finds no descent (measured: it
     otherwise stopped 3-5 deg off on two generated queries); ``"fd"`` takes one-sided
     finite differences around each accepted pose (6 renders)."""
     flow = jacobian == "flow"
     lam = state.get("lambda", config.damping)
-    if flow:
-        r, J = level.linearize(w2c @ T, w2c)
-    else:
-        r, J = level.residual(w2c @ T), None
+    r, out = level.evaluate(w2c @ T)
+    J = level.flow_jacobian(r, out, w2c) if flow else None
     cost = float(r.pow(2).mean())
     eye6 = torch.eye(6, dtype=torch.float64, device=r.device)
     h = config.fd_step
@@ -258,16 +259,14 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
             A = JtJ + lam * torch.diag(JtJ.diagonal().clamp_min(1e-12))
             delta = -torch.linalg.solve(A, Jtr)
             T_new = se3_exp(delta.to(T.dtype)) @ T
-            if flow:
-                r_new, J_new = level.linearize(w2c @ T_new, w2c)
-            else:
-                r_new, J_new = level.residual(w2c @ T_new), None
+            r_new, out_new = level.evaluate(w2c @ T_new)
             cost_new = float(r_new.pow(2).mean())
             if cost_new < cost:
                 improved = True
                 lam = max(lam / 3, 1e-7)
                 rel = (cost - cost_new) / max(cost, 1e-12)
-                T, r, J, cost = T_new, r_new, J_new, cost_new
+                T, r, cost = T_new, r_new, cost_new
+                J = level.flow_jacobian(r, out_new, w2c) if flow else None
                 exact = not flow
                 break
             lam *= 4

@@ -44,13 +44,12 @@ def test_a_failing_flow_jacobian_falls_back_to_finite_differences(monkeypatch):
     truth = se3_exp(torch.tensor([0.03, -0.02, 0.03, 0.05, -0.03, 0.04])) @ start.world_to_cam
     with torch.no_grad():
         query = render(cloud, start.with_pose(truth)).image
-    linearize = _Level.linearize
+    flow_jacobian = _Level.flow_jacobian
 
-    def uphill(self, viewmat, base):  # a flow Jacobian whose steps never descend
-        r, J = linearize(self, viewmat, base)
-        return r, -J
+    def uphill(self, r, out, base):  # a flow Jacobian whose steps never descend
+        return -flow_jacobian(self, r, out, base)
 
-    monkeypatch.setattr(_Level, "linearize", uphill)
+    monkeypatch.setattr(_Level, "flow_jacobian", uphill)
     config = RefineConfig(levels=(32,), iterations=(12,), blur_sigma=(1.0,), jacobians=("flow",))
     res = refine(cloud, [start], query, config)
     rot, trans = pose_errors(res.cam_to_world, torch.linalg.inv(truth))
@@ -77,7 +76,8 @@ def test_flow_jacobian_agrees_with_finite_differences():
         level = _Level(cloud, cam, query, 48, 1.0, torch.ones(3))
         w2c = level.camera.world_to_cam
         T = se3_exp(torch.tensor([0.01, -0.02, 0.01, 0.02, 0.01, -0.03]))
-        r, J = level.linearize(w2c @ T, w2c)
+        r, out = level.evaluate(w2c @ T)
+        J = level.flow_jacobian(r, out, w2c)
         h = 1e-3
         for k in range(6):
             step = torch.zeros(6)
