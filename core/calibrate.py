@@ -40,7 +40,7 @@ def calibrate(detector, views: list[View], *, margin: float = 0.1,
     weights and thresholds; returns the ``calibration`` metadata (also applied)."""
     if not views:
         raise ValueError("calibration needs at least one defect-free view")
-    detector.feature_distance = detector.config.feature_distance  # thresholds depend on it
+    detector.apply_calibration({})  # start uncalibrated: the config's feature distance
     terms = []
     for v in views:
         query = detector._working_image(v.image)
