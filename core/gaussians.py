@@ -9,11 +9,17 @@ on them directly):
 * ``quats``          ``[N, 4]`` rotation, wxyz, not necessarily normalised;
 * ``opacity_logits`` ``[N]``    logit of the opacity;
 * ``colors``         ``[N, 3]`` SH degree-0 coefficients (``f_dc``); ``rgb = 0.5 + C0 * f_dc``.
+
+and one setting of how the cloud is rendered, fixed when it is trained: ``low_pass``, the
+variance (px^2) added to each projected 2D covariance's diagonal. 3DGS uses 0.3;
+``TrainConfig.low_pass`` says why the cpu preset uses less. It travels in the ``.ply``
+header as the comment ``low_pass <value>``; a file without it gets 3DGS's 0.3.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +29,8 @@ from torch import Tensor
 
 from .se3 import quaternion_multiply, rotation_to_quaternion
 
+DEFAULT_LOW_PASS = 0.3  # px^2, 3DGS's screen-space low-pass
+TENSOR_FIELDS = ("means", "log_scales", "quats", "opacity_logits", "colors")
 SH_C0 = 0.28209479177387814  # the degree-0 real spherical harmonic, 1 / (2 sqrt(pi))
 
 
@@ -43,8 +51,11 @@ class GaussianCloud:
     quats: Tensor  # [N, 4] wxyz
     opacity_logits: Tensor  # [N]
     colors: Tensor  # [N, 3] SH degree 0
+    low_pass: float = DEFAULT_LOW_PASS  # px^2 added to the 2D covariance's diagonal
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.low_pass) and self.low_pass >= 0):
+            raise ValueError(f"GaussianCloud.low_pass must be >= 0, got {self.low_pass}")
         n = self.means.shape[0]
         expected = {"means": (n, 3), "log_scales": (n, 3), "quats": (n, 4),
                     "opacity_logits": (n,), "colors": (n, 3)}
@@ -72,10 +83,12 @@ class GaussianCloud:
 
     # --- plumbing -----------------------------------------------------------------------
     def tensors(self) -> dict[str, Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """The parameters by field name (``low_pass`` is a setting, not among them)."""
+        return {name: getattr(self, name) for name in TENSOR_FIELDS}
 
     def map(self, fn) -> "GaussianCloud":
-        return GaussianCloud(**{k: fn(v) for k, v in self.tensors().items()})
+        return GaussianCloud(**{k: fn(v) for k, v in self.tensors().items()},
+                             low_pass=self.low_pass)
 
     def to(self, device: torch.device | str) -> "GaussianCloud":
         return self.map(lambda t: t.to(device))
@@ -121,7 +134,7 @@ class GaussianCloud:
         q = rotation_to_quaternion(rot).to(self.quats.dtype)
         return GaussianCloud(self.means @ rot.T + t, self.log_scales,
                              quaternion_multiply(q.expand_as(self.quats), self.quats),
-                             self.opacity_logits, self.colors)
+                             self.opacity_logits, self.colors, self.low_pass)
 
     # --- 3DGS .ply ----------------------------------------------------------------------
     def save_ply(self, path: str | Path) -> None:
@@ -135,13 +148,20 @@ class GaussianCloud:
         data = np.empty(n, dtype=[(name, "f4") for name in names])
         for i, name in enumerate(names):
             data[name] = columns[:, i]
-        PlyData([PlyElement.describe(data, "vertex")], text=False).write(str(path))
+        PlyData([PlyElement.describe(data, "vertex")], text=False,
+                comments=[f"low_pass {self.low_pass!r}"]).write(str(path))
 
     @staticmethod
     def load_ply(path: str | Path) -> "GaussianCloud":
         """Read a 3DGS ``.ply`` (higher SH bands, if any, are ignored)."""
         try:
-            vertex = PlyData.read(str(path))["vertex"]
+            ply = PlyData.read(str(path))
+            vertex = ply["vertex"]
+            low_pass = DEFAULT_LOW_PASS
+            for comment in ply.comments:
+                key, _, value = comment.partition(" ")
+                if key == "low_pass":
+                    low_pass = float(value)
         except (OSError, ValueError, KeyError) as exc:
             raise ValueError(f"{path}: not a readable Gaussian-splat .ply ({exc})") from exc
         names = set(vertex.data.dtype.names or ())
@@ -154,4 +174,4 @@ class GaussianCloud:
 
         return GaussianCloud(cols("x", "y", "z"), cols("scale_0", "scale_1", "scale_2"),
                              cols("rot_0", "rot_1", "rot_2", "rot_3"), cols("opacity")[:, 0],
-                             cols("f_dc_0", "f_dc_1", "f_dc_2"))
+                             cols("f_dc_0", "f_dc_1", "f_dc_2"), low_pass)

@@ -6,8 +6,8 @@ Modelled on gsplat's ``rasterization()``; the semantics are those of 3DGS (Kerbl
   ``viewmat``; 3D covariance ``Sigma = R_q S S^T R_q^T`` with ``R_q`` from the normalised
   wxyz quaternion and ``S = diag(exp(log_scales))``; 2D covariance ``J W Sigma W^T J^T``
   with ``J`` the Jacobian of the perspective projection at ``t`` (``x/z`` and ``y/z`` clamped
-  to 1.3 times the half field of view, as 3DGS does) plus a 0.3 px^2 low-pass on the
-  diagonal. ``means2d = (fx x/z + cx, fy y/z + cy)`` in pixels: pixel ``(u, v)`` covers
+  to 1.3 times the half field of view, as 3DGS does) plus the cloud's low-pass
+  ``cloud.low_pass`` (px^2, 0.3 in 3DGS) on the diagonal. ``means2d = (fx x/z + cx, fy y/z + cy)`` in pixels: pixel ``(u, v)`` covers
   ``[u, u+1) x [v, v+1)`` and has its centre at ``(u + 0.5, v + 0.5)`` (``core.camera``).
 * **Culling.** A Gaussian is dropped (``radii == 0``) when ``z <= NEAR_PLANE``, when its 2D
   covariance is degenerate, or when its ``radius = ceil(3 sqrt(lambda_max))`` box lies off
@@ -60,7 +60,6 @@ from .camera import Camera
 from .gaussians import GaussianCloud
 
 NEAR_PLANE = 0.01  # camera-space z below which a Gaussian is culled
-EPS2D = 0.3  # low-pass filter added to the 2D covariance's diagonal, px^2
 ALPHA_MIN = 1.0 / 255.0  # pairs with a smaller alpha are skipped
 ALPHA_MAX = 0.99  # alpha is clamped to this
 T_MIN = 1e-4  # a pixel stops once its transmittance would fall below this
@@ -151,7 +150,7 @@ def _project(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> _Projecte
     intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
             int(camera.width), int(camera.height))
     means2d, conics_t, depths, cov_t, radii = _ProjectFn.apply(
-        cloud.means, cloud.log_scales, cloud.quats, viewmat, intr)
+        cloud.means, cloud.log_scales, cloud.quats, viewmat, intr, float(cloud.low_pass))
     return _Projected(means2d, conics_t.T, cov_t.T, depths, radii)
 
 
@@ -165,7 +164,7 @@ def _fov_limits(intr):
             -(cy / fy) - lim_y, (height - cy) / fy + lim_y)
 
 
-def _project_forward(means, log_scales, quats, viewmat, intr):
+def _project_forward(means, log_scales, quats, viewmat, intr, low_pass: float):
     fx, fy, cx, cy, width, height = intr
     lo_x, hi_x, lo_y, hi_y = _fov_limits(intr)
     rot_w = viewmat[:3, :3]
@@ -191,7 +190,7 @@ def _project_forward(means, log_scales, quats, viewmat, intr):
     # T = J W R_q S [2, 3, N]; its Gram matrix plus the low-pass is the 2D covariance
     t = (jw[:, :, None] * rs[None]).sum(1)
     cov = (t[:, None] * t[None]).sum(2)  # [2, 2, N]
-    a, b, c = cov[0, 0] + EPS2D, cov[0, 1], cov[1, 1] + EPS2D
+    a, b, c = cov[0, 0] + low_pass, cov[0, 1], cov[1, 1] + low_pass
     det = a * c - b * b
     ok = in_front & (det > 0)
     inv_det = torch.where(ok, torch.where(ok, det, torch.ones_like(det)).reciprocal(),
@@ -215,9 +214,9 @@ class _ProjectFn(torch.autograd.Function):
     the radii ``[N]`` (the last two without gradient)."""
 
     @staticmethod
-    def forward(ctx, means, log_scales, quats, viewmat, intr):
+    def forward(ctx, means, log_scales, quats, viewmat, intr, low_pass):
         means2d, conics, z, cov_diag, radii, saved = _project_forward(
-            means, log_scales, quats, viewmat, intr)
+            means, log_scales, quats, viewmat, intr, low_pass)
         ctx.intr = intr
         ctx.save_for_backward(*saved)
         ctx.mark_non_differentiable(cov_diag, radii)
@@ -279,7 +278,7 @@ class _ProjectFn(torch.autograd.Function):
             g_view = torch.zeros_like(viewmat)
             g_view[:3, :3] = g_rot
             g_view[:3, 3] = g_pc.sum(1)
-        return g_means, g_log_scales, g_quats, g_view, None
+        return g_means, g_log_scales, g_quats, g_view, None, None
 
 
 # --- tiles -------------------------------------------------------------------------------
@@ -624,7 +623,7 @@ def _render_gsplat(cloud: GaussianCloud, camera: Camera, background: Tensor,
     colors, alphas, meta = rasterization(
         cloud.means, cloud.quats, cloud.log_scales.exp(), torch.sigmoid(cloud.opacity_logits),
         cloud.rgb, viewmat[None], K[None], camera.width, camera.height,
-        near_plane=NEAR_PLANE, eps2d=EPS2D, packed=False, backgrounds=background[None],
+        near_plane=NEAR_PLANE, eps2d=float(cloud.low_pass), packed=False, backgrounds=background[None],
         render_mode="RGB+D")
     means2d = meta["means2d"][0]  # [N, 2], a view of gsplat's [1, N, 2]
     if means2d.requires_grad:  # hand gsplat's gradient of its [1, N, 2] to the view

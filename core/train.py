@@ -44,6 +44,12 @@ class TrainConfig:
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     ssim_weight: float = 0.2
+    # px^2 added to each projected covariance (GaussianCloud.low_pass). 3DGS's 0.3 blurs
+    # every edge more than anti-aliased images are blurred (an area average over the
+    # pixel has a variance of 1/12 px^2). At 128 px it cost ~3.5 dB on a generated class,
+    # and the model's silhouettes came out off by a view-dependent ~0.2 px, which biased
+    # pose refinement by ~0.007 rad even on training views (docs/RESULTS.md)
+    low_pass: float = 0.03
     densify: DensifyConfig = field(default_factory=DensifyConfig)
     holdout_every: int = 10  # every n-th view is held out for PSNR/SSIM and calibration
     eval_every: int = 500
@@ -51,9 +57,9 @@ class TrainConfig:
 
     @staticmethod
     def cpu(**overrides) -> "TrainConfig":
-        """Fits in minutes on 2 CPU cores at 128 px (lego, 100 views: 242 s, 29.2 dB on
-        its 200 test views; a 30k cap gave 30.2 dB in 347 s and made
-        every later render, so pose search, twice as slow)."""
+        """Fits in minutes on 2 CPU cores at 128 px (lego, 100 views: 185 s, 30.2 dB on
+        its 200 test views; with 3DGS's 0.3 px^2 low-pass 242 s and 29.2 dB; a 30k cap
+        made every later render, so pose search, twice as slow)."""
         cfg = TrainConfig(densify=DensifyConfig(start=200, stop=2200, every=100,
                                                 reset_every=1000, max_gaussians=15_000))
         return cfg.with_overrides(**overrides)
@@ -62,7 +68,7 @@ class TrainConfig:
     def paper(**overrides) -> "TrainConfig":
         """The reference schedule: 30k iterations at full resolution (for a GPU)."""
         cfg = TrainConfig(iterations=30_000, size=800, max_gaussians=1_000_000,
-                          init_points=100_000, eval_every=5000,
+                          init_points=100_000, eval_every=5000, low_pass=0.3,
                           densify=DensifyConfig(max_gaussians=1_000_000))
         return cfg.with_overrides(**overrides)
 
@@ -205,7 +211,8 @@ def _median_colour(points: Tensor, views: list[View], max_views: int = 24) -> Te
 def initial_cloud(views: list[View], config: TrainConfig, generator: torch.Generator) -> GaussianCloud:
     n = min(config.init_points, config.densify.max_gaussians)
     points, rgb, voxel = visual_hull_points(views, n, config.hull_grid, generator=generator)
-    return GaussianCloud.from_points(points, rgb.clamp(0.02, 0.98), 0.5 * voxel, opacity=0.1)
+    cloud = GaussianCloud.from_points(points, rgb.clamp(0.02, 0.98), 0.5 * voxel, opacity=0.1)
+    return replace(cloud, low_pass=config.low_pass)
 
 
 def _resize_views(views: list[View], size: int) -> list[View]:
@@ -278,13 +285,14 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
         if not order:
             order = torch.randperm(len(cams), generator=generator).tolist()
         i = order.pop()
-        out = render(GaussianCloud(**params), cams[i], background)
+        out = render(GaussianCloud(**params, low_pass=config.low_pass), cams[i], background)
         loss = photometric_loss(out.image, images[i], config.ssim_weight)
         loss.backward()
         # evaluate before this step's densification (an opacity reset would spoil it)
         evaluated = holdout and (step % config.eval_every == 0 or step == config.iterations)
         if evaluated:
-            holdout_psnr = evaluate(GaussianCloud(**params).detach(), holdout, background)[0]
+            holdout_psnr = evaluate(GaussianCloud(**params, low_pass=config.low_pass).detach(),
+                                    holdout, background)[0]
             history.append({"iteration": step, "holdout_psnr": holdout_psnr,
                             "gaussians": params["means"].shape[0], "loss": float(loss.detach())})
         strategy.step_post_backward(params, optimizer, out, step, cams[i].width, cams[i].height)
@@ -301,7 +309,7 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
                                    params["means"].shape[0], elapsed,
                                    elapsed / step * (config.iterations - step)))
 
-    final = GaussianCloud(**{k: p.detach() for k, p in params.items()})
+    final = GaussianCloud(**{k: p.detach() for k, p in params.items()}, low_pass=config.low_pass)
     alive = _drop_invisible(final)
     p, s = evaluate(alive, holdout, background) if holdout else (None, None)
     return TrainResult(alive, train_views, holdout, p, s, initial_psnr,

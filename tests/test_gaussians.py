@@ -1,3 +1,6 @@
+from dataclasses import replace
+
+import pytest
 import torch
 
 from core import se3
@@ -14,15 +17,28 @@ def random_cloud(n=50, seed=0, dtype=torch.float32):
 
 
 def test_ply_round_trip(tmp_path):
-    cloud = random_cloud()
+    cloud = replace(random_cloud(), low_pass=0.1)
     path = tmp_path / "cloud.ply"
     cloud.save_ply(path)
     back = GaussianCloud.load_ply(path)
     for k, v in cloud.tensors().items():
         assert torch.equal(back.tensors()[k], v), k
+    assert back.low_pass == 0.1
     header = path.read_bytes()[:600].decode("latin-1")
     for prop in ["x", "f_dc_0", "opacity", "scale_2", "rot_3"]:
         assert f"property float {prop}\n" in header
+
+
+def test_a_ply_without_the_low_pass_comment_gets_3dgs_value(tmp_path):
+    path = tmp_path / "cloud.ply"
+    replace(random_cloud(), low_pass=0.05).save_ply(path)
+    raw = path.read_bytes()
+    stripped = raw.replace(b"comment low_pass 0.05\n", b"")
+    assert len(stripped) < len(raw)
+    path.write_bytes(stripped)  # as written by 3DGS or an older version of this service
+    assert GaussianCloud.load_ply(path).low_pass == 0.3
+    with pytest.raises(ValueError, match="low_pass"):
+        replace(random_cloud(), low_pass=-0.1)
 
 
 def test_transform_moves_means_and_rotations():

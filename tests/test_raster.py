@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -57,14 +58,16 @@ def _dense_reference(cloud, cam, background):
     return rgb + (1 - acc) * background[:, None, None], acc, depth
 
 
-def test_single_isotropic_gaussian_closed_form():
+@pytest.mark.parametrize("low_pass", [0.3, 0.1, 0.0])
+def test_single_isotropic_gaussian_closed_form(low_pass):
     cam = _camera()
     scale, opacity, colour = 0.06, 0.8, torch.tensor([0.9, 0.2, 0.1])
     bg = torch.tensor([0.1, 0.5, 1.0])
-    out = render(_cloud([[0.0, 0.0, 0.0]], colour[None], scale, opacity), cam, bg)
+    cloud = replace(_cloud([[0.0, 0.0, 0.0]], colour[None], scale, opacity), low_pass=low_pass)
+    out = render(cloud, cam, bg)
     assert out.image.shape == (3, 25, 31) and out.alpha.shape == out.depth.shape == (1, 25, 31)
     assert torch.allclose(out.means2d, torch.tensor([[15.5, 12.5]]))
-    sigma2 = (cam.fx * scale / 4.0) ** 2 + 0.3
+    sigma2 = (cam.fx * scale / 4.0) ** 2 + low_pass
     # 3DGS: lambda_max = mid + sqrt(max(0.1, mid^2 - det)), so sigma2 + sqrt(0.1) here
     assert out.radii.tolist() == [math.ceil(3 * math.sqrt(sigma2 + math.sqrt(0.1)))]
     dy, dx = torch.meshgrid(torch.arange(25) - 12.0, torch.arange(31) - 15.0, indexing="ij")
@@ -154,7 +157,7 @@ def test_projection_gradcheck_with_clamped_and_culled_gaussians():
     w2c = cam.world_to_cam.double()
 
     def f(means, log_scales, quats, xi):
-        out = raster._ProjectFn.apply(means, log_scales, quats, w2c @ se3_exp(xi), intr)
+        out = raster._ProjectFn.apply(means, log_scales, quats, w2c @ se3_exp(xi), intr, 0.1)
         return out[:3]  # means2d, conics, depths
 
     inputs = [t.clone().requires_grad_() for t in (cloud.means, cloud.log_scales, cloud.quats)]
