@@ -20,15 +20,21 @@ Methods:
   optimum is the residual's own). The default takes flow at 32 and 64 px and finite
   differences at the working size (128 px: first on images blurred by 0.5 px, then
   unblurred): on lego that is more accurate than finite differences throughout (mean
-  translation error 0.0094 vs 0.0097) with 90 renders instead of 199. Several hypotheses
-  are refined briefly at the coarsest level and the best one is continued.
+  translation error 0.0094 vs 0.0097) with 90 renders instead of 199.
+
+  Several hypotheses: each runs ``screen_iterations`` at the coarsest level; the
+  ``finalists`` lowest then run the second level, and the lowest of them goes on (at
+  32 px alone, a pose turned by 60-90 deg can fit a near-symmetric object better than the
+  right one). From ``outlier_from_level`` on (the working size), each level first leaves
+  out the blobs where the render and the query disagree (:meth:`_Level.mask_outliers`): a
+  missing brick or a burr would otherwise pull the pose towards hiding it.
 
 Every render is counted (``PoseResult.renders``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 import torch.nn.functional as F
@@ -55,7 +61,17 @@ class RefineConfig:
     # second without blur); sides above the query's own are clamped to it and merged
     levels: tuple[int, ...] = (32, 64, 128, 128)
     iterations: tuple[int, ...] = (12, 8, 10, 4)  # most LM iterations per level
-    screen_iterations: int = 3  # per hypothesis at the coarsest level before choosing
+    # with several starting poses: iterations of each at the first level (instead of
+    # iterations[0]), and how many of the lowest then run the second level
+    screen_iterations: int = 3
+    finalists: int = 2
+    # from this level on (index into the levels left after clamping to the query's size),
+    # blobs where render and query differ by more than outlier_threshold and that are at
+    # least outlier_width (odd) px across are left out of the residual
+    # (:meth:`_Level.mask_outliers`); None: never
+    outlier_from_level: int | None = 2
+    outlier_threshold: float = 0.2
+    outlier_width: int = 3
     fd_step: float = 1e-3  # finite-difference step (radians / scene units)
     damping: float = 1e-3
     tolerance: float = 1e-5  # stop a level when the step is below this
@@ -70,6 +86,11 @@ class RefineConfig:
     def __post_init__(self) -> None:
         if self.method not in ("lm", "paper"):
             raise ValueError(f"unknown refinement method {self.method!r}: 'lm' or 'paper'")
+        if self.finalists < 1:
+            raise ValueError(f"finalists must be at least 1, got {self.finalists}")
+        if self.outlier_width < 1 or self.outlier_width % 2 == 0 or not self.outlier_threshold > 0:
+            raise ValueError("outlier_width must be odd and positive and outlier_threshold "
+                             f"positive, got {self.outlier_width} and {self.outlier_threshold}")
         if not (len(self.levels) == len(self.iterations) == len(self.blur_sigma)
                 == len(self.jacobians)):
             raise ValueError("levels, iterations, blur_sigma and jacobians need one entry per "
@@ -112,6 +133,17 @@ def resize_image(image: Tensor, width: int, height: int) -> Tensor:
         return image
     return F.interpolate(image[None], size=(height, width), mode="bilinear",
                          antialias=True, align_corners=False)[0]
+
+
+def _cloud_at_scale(cloud: GaussianCloud, s: float) -> GaussianCloud:
+    """``cloud`` to be rendered at ``s`` (<= 1) times the resolution it was trained at, with
+    the low-pass that makes the render look like the full-size render shrunk the way the
+    query is (:func:`resize_image`, a triangle filter of variance ~1/6 output px^2): in
+    output pixels the trained low-pass scales by ``s^2`` and the filter adds
+    ``(1 - s^2) / 6``. At ``s = 1`` the cloud is unchanged."""
+    if s >= 1:
+        return cloud
+    return replace(cloud, low_pass=cloud.low_pass * s * s + (1 - s * s) / 6)
 
 
 def _level_camera(camera: Camera, side: int) -> Camera:
@@ -159,13 +191,17 @@ def _refine_adam(cloud, start: Camera, query, config: RefineConfig, background) 
 
 # --- Levenberg-Marquardt ---------------------------------------------------------------------
 class _Level:
-    """One resolution level: the camera at that size and the blurred query."""
+    """One resolution level: the camera at that size, the blurred query and the per-pixel
+    weights of the residual (1, or 0 where :meth:`mask_outliers` found a defect-like
+    blob)."""
 
     def __init__(self, cloud, camera: Camera, query: Tensor, side: int, sigma: float, background):
-        self.cloud, self.background, self.sigma = cloud, background, sigma
+        self.background, self.sigma = background, sigma
         self.camera = _level_camera(camera, side)
+        self.cloud = _cloud_at_scale(cloud, self.camera.width / camera.width)
         q = resize_image(query, self.camera.width, self.camera.height)
         self.target = self._blur(q).reshape(-1)
+        self.weight: Tensor | None = None  # [P] or None (all ones)
         self.renders = 0
 
     def _blur(self, img: Tensor) -> Tensor:
@@ -175,17 +211,38 @@ class _Level:
         return gaussian_blur2d(img[None], (k, k), (self.sigma, self.sigma))[0]
 
     def evaluate(self, viewmat: Tensor) -> tuple[Tensor, RenderOutput]:
-        """Residual ``[P]`` (blurred render minus blurred query) of one render at ``viewmat``,
-        and that render."""
+        """Weighted residual ``[P]`` (blurred render minus blurred query) of one render at
+        ``viewmat``, and that render."""
         self.renders += 1
         out = render(self.cloud, self.camera, self.background, viewmat=viewmat)
-        return self._blur(out.image).reshape(-1) - self.target, out
+        r = self._blur(out.image).reshape(-1) - self.target
+        return (r if self.weight is None else r * self.weight), out
 
     def residual(self, viewmat: Tensor) -> Tensor:
         return self.evaluate(viewmat)[0]
 
-    def flow_jacobian(self, r: Tensor, out: RenderOutput, base: Tensor) -> Tensor:
-        """Flow Jacobian ``[P, 6]`` of the residual ``r`` of the render ``out`` (from
+    def mask_outliers(self, viewmat: Tensor, threshold: float, width: int) -> float:
+        """Give zero weight to blobs where render and query disagree (a defect: a missing
+        brick, a burr, a stain), so that they do not pull the pose.
+
+        A pixel disagrees when its largest channel difference exceeds ``threshold``; a
+        morphological opening with a ``width`` square keeps only the regions at least
+        ``width`` px across (misaligned or soft edges give thinner lines), and the blobs
+        are dilated by ``width`` px. Returns the share of pixels masked."""
+        self.weight = None
+        r, _ = self.evaluate(viewmat)
+        h, w = self.camera.height, self.camera.width
+        bad = (r.view(3, h, w).abs().amax(0) > threshold).to(r.dtype)[None, None]
+        pad = width // 2
+        opened = F.max_pool2d(-F.max_pool2d(-bad, width, 1, pad), width, 1, pad)
+        blobs = F.max_pool2d(opened, 2 * width + 1, 1, width)[0, 0] > 0
+        if not blobs.any():
+            return 0.0
+        self.weight = (~blobs).to(r.dtype).reshape(1, -1).expand(3, -1).reshape(-1)
+        return float(blobs.float().mean())
+
+    def flow_jacobian(self, out: RenderOutput, base: Tensor) -> Tensor:
+        """Flow Jacobian ``[P, 6]`` of the (weighted) residual at the render ``out`` (from
         :meth:`evaluate`), without another render.
 
         The perturbation is ``viewmat = base @ exp(delta) @ T`` (``base`` the starting
@@ -195,7 +252,7 @@ class _Level:
         ``-grad(I) . d u`` (brightness constancy). Pixels with no surface nearby (blurred
         alpha below 1 %) get zero rows.
         """
-        img = (r + self.target).view(3, *out.image.shape[-2:])  # the blurred render
+        img = self._blur(out.image)
         ad = self._blur(torch.cat([out.alpha, out.depth]))
         alpha, z = ad[0], ad[1] / ad[0].clamp_min(1e-6)
         valid = alpha > 0.01
@@ -222,8 +279,8 @@ class _Level:
         dv = cam.fy * inv_z * (dxc[1] - yn * dxc[2])
         grad = spatial_gradient(img[None], mode="diff")[0]  # [3, 2, H, W]: d/du, d/dv
         jac = -(grad[:, 0, None] * du[None] + grad[:, 1, None] * dv[None])  # [3, 6, H, W]
-        jac = jac * valid
-        return jac.permute(0, 2, 3, 1).reshape(-1, 6)
+        jac = (jac * valid).permute(0, 2, 3, 1).reshape(-1, 6)
+        return jac if self.weight is None else jac * self.weight[:, None]
 
 
 @torch.no_grad()
@@ -238,7 +295,7 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
     flow = jacobian == "flow"
     lam = state.get("lambda", config.damping)
     r, out = level.evaluate(w2c @ T)
-    J = level.flow_jacobian(r, out, w2c) if flow else None
+    J = level.flow_jacobian(out, w2c) if flow else None
     cost = float(r.pow(2).mean())
     eye6 = torch.eye(6, dtype=torch.float64, device=r.device)
     h = config.fd_step
@@ -266,7 +323,7 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
                 lam = max(lam / 3, 1e-7)
                 rel = (cost - cost_new) / max(cost, 1e-12)
                 T, r, cost = T_new, r_new, cost_new
-                J = level.flow_jacobian(r, out_new, w2c) if flow else None
+                J = level.flow_jacobian(out_new, w2c) if flow else None
                 exact = not flow
                 break
             lam *= 4
@@ -297,38 +354,66 @@ def _levels_for(config: RefineConfig, side: int) -> list[tuple[int, int, float, 
     return levels
 
 
+@dataclass
+class _Candidate:
+    """A starting pose being refined: its index, camera, transform so far and LM state."""
+
+    index: int
+    camera: Camera
+    T: Tensor  # [4, 4], the refined world_to_cam is camera.world_to_cam @ T
+    state: dict
+    cost: float = float("inf")
+    converged: bool = False
+
+
 def _refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, background) -> PoseResult:
     starts = [c.to(cloud.device) for c in starts]
     levels = _levels_for(config, max(starts[0].width, starts[0].height))
     renders = 0
+
+    masked: list[float] = []  # share of pixels masked, per level that masks
+
+    def advance(c: _Candidate, level_index: int, iters: int) -> None:
+        """Up to ``iters`` LM iterations of ``c`` at ``levels[level_index]``."""
+        nonlocal renders
+        if iters <= 0:
+            return
+        side, _, sigma, jac = levels[level_index]
+        level = _Level(cloud, c.camera, query, side, sigma, background)
+        w2c = c.camera.world_to_cam
+        if config.outlier_from_level is not None and level_index >= config.outlier_from_level:
+            masked.append(level.mask_outliers(w2c @ c.T, config.outlier_threshold,
+                                              config.outlier_width))
+        c.state["renders"] = renders
+        c.T, c.cost, c.converged = _lm_iterations(level, w2c, c.T, config, iters, c.state, jac)
+        renders += level.renders
+
     # screen every hypothesis briefly at the coarsest level
-    side0, iters0, sigma0, jac0 = levels[0]
-    candidates = []
-    for i, cam in enumerate(starts):
-        level = _Level(cloud, cam, query, side0, sigma0, background)
-        eye = torch.eye(4, device=cloud.device, dtype=cam.world_to_cam.dtype)
-        state: dict = {}
-        n = config.screen_iterations if len(starts) > 1 else iters0
-        state["renders"] = renders
-        T, cost, conv = _lm_iterations(level, cam.world_to_cam, eye, config, n, state, jac0)
-        renders += level.renders
-        candidates.append((cost, i, T, state, conv))
-    cost, best, T, state, converged = min(candidates, key=lambda c: c[0])
-    cam = starts[best]
-    w2c = cam.world_to_cam
-    for li, (side, iters, sigma, jac) in enumerate(levels):
-        if li == 0 and len(starts) == 1:
-            continue  # already done at full length above
-        left = iters - config.screen_iterations if li == 0 else iters
-        if left <= 0:
-            continue
-        level = _Level(cloud, cam, query, side, sigma, background)
-        state["renders"] = renders
-        T, cost, converged = _lm_iterations(level, w2c, T, config, left, state, jac)
-        renders += level.renders
-    final = w2c @ T
+    candidates = [_Candidate(i, cam, torch.eye(4, device=cloud.device,
+                                               dtype=cam.world_to_cam.dtype), {})
+                  for i, cam in enumerate(starts)]
+    several = len(candidates) > 1
+    for c in candidates:
+        advance(c, 0, config.screen_iterations if several else levels[0][1])
+    screen_costs = [c.cost for c in candidates]
+    candidates.sort(key=lambda c: c.cost)
+    next_level = 1
+    if several and len(levels) == 1:  # no second level to compare at: finish this one
+        advance(candidates[0], 0, levels[0][1] - config.screen_iterations)
+    elif several:  # the finalists run the second level; the best of them goes on
+        candidates = candidates[:config.finalists]
+        for c in candidates:
+            advance(c, 1, levels[1][1])
+        candidates.sort(key=lambda c: c.cost)
+        next_level = 2
+    best = candidates[0]
+    for li in range(next_level, len(levels)):
+        advance(best, li, levels[li][1])
+    cam, T, converged = best.camera, best.T, best.converged
+    final = cam.world_to_cam @ T
     with torch.no_grad():
         img = render(cloud, cam, background, viewmat=final).image
         loss = photometric_loss(img, query)
-    return PoseResult(final, float(loss), renders + 1, converged, hypothesis=best,
-                      extra={"screen_costs": [c[0] for c in candidates]})
+    return PoseResult(final, float(loss), renders + 1, converged, hypothesis=best.index,
+                      extra={"screen_costs": screen_costs,
+                             "masked_share": max(masked, default=0.0)})

@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import torch
 
@@ -46,8 +47,8 @@ def test_a_failing_flow_jacobian_falls_back_to_finite_differences(monkeypatch):
         query = render(cloud, start.with_pose(truth)).image
     flow_jacobian = _Level.flow_jacobian
 
-    def uphill(self, r, out, base):  # a flow Jacobian whose steps never descend
-        return -flow_jacobian(self, r, out, base)
+    def uphill(self, out, base):  # a flow Jacobian whose steps never descend
+        return -flow_jacobian(self, out, base)
 
     monkeypatch.setattr(_Level, "flow_jacobian", uphill)
     config = RefineConfig(levels=(32,), iterations=(12,), blur_sigma=(1.0,), jacobians=("flow",))
@@ -77,7 +78,7 @@ def test_flow_jacobian_agrees_with_finite_differences():
         w2c = level.camera.world_to_cam
         T = se3_exp(torch.tensor([0.01, -0.02, 0.01, 0.02, 0.01, -0.03]))
         r, out = level.evaluate(w2c @ T)
-        J = level.flow_jacobian(r, out, w2c)
+        J = level.flow_jacobian(out, w2c)
         h = 1e-3
         for k in range(6):
             step = torch.zeros(6)
@@ -93,6 +94,10 @@ def test_refine_config_checks_its_levels():
         RefineConfig(levels=(16, 32), iterations=(6, 3), blur_sigma=(1.0, 0.5))
     with pytest.raises(ValueError, match="unknown Jacobian"):
         RefineConfig(levels=(16,), iterations=(6,), blur_sigma=(1.0,), jacobians=("ad",))
+    with pytest.raises(ValueError, match="finalists"):
+        RefineConfig(finalists=0)
+    with pytest.raises(ValueError, match="outlier_width"):
+        RefineConfig(outlier_width=4)
 
 
 def test_paper_refinement_reduces_the_loss():
@@ -135,3 +140,76 @@ def test_levels_are_clamped_to_the_query_size():
     assert [lv[0] for lv in small] == [32, 48]
     assert sum(lv[1] for lv in small) == sum(config.iterations)
     assert small[-1][3] == "fd"  # the finest level's Jacobian and blur are kept
+
+
+def test_finalists_are_chosen_at_the_second_level(monkeypatch):
+    """Screening ranks the starts at the first level; the ``finalists`` lowest run the
+    second level, and the lowest there goes on, even if it screened worse."""
+    import core.refine as refine_module
+
+    # cost per (level side, start index): start 2 screens best but is wrong at 32 px
+    costs = {16: [0.3, 0.2, 0.1, 0.4], 32: [0.9, 0.5, 0.8, 0.0]}
+    calls = []
+
+    def fake(level, w2c, T, config, max_iter, state, jacobian):
+        i = int(w2c[0, 3].item())  # the start's index, planted in its translation
+        calls.append((level.camera.width, i))
+        return T, costs.get(level.camera.width, [0.0] * 4)[i], True
+
+    monkeypatch.setattr(refine_module, "_lm_iterations", fake)
+    cloud = blob_scene(50)
+    base = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    starts = []
+    for i in range(4):
+        w2c = base.world_to_cam.clone()
+        w2c[0, 3] = float(i)
+        starts.append(base.with_pose(w2c))
+    config = RefineConfig(levels=(16, 32, 48), iterations=(6, 4, 2), blur_sigma=(1, 1, 0),
+                          jacobians=("flow", "flow", "fd"), finalists=2,
+                          outlier_from_level=None)
+    res = refine(cloud, starts, torch.ones(3, 48, 48), config)
+    assert res.extra["screen_costs"] == [0.3, 0.2, 0.1, 0.4]  # in the starts' order
+    # screening of all four, then the two lowest (2, then 1) at 32 px, then 1 goes on
+    assert calls == [(16, 0), (16, 1), (16, 2), (16, 3), (32, 2), (32, 1), (48, 1)]
+    assert res.hypothesis == 1
+    one = refine(cloud, starts, torch.ones(3, 48, 48), replace(config, finalists=1))
+    assert one.hypothesis == 2  # the screening's choice when there is no second round
+
+
+def test_outlier_mask_keeps_thin_edges_and_drops_blobs():
+    cloud = blob_scene()
+    cam = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    with torch.no_grad():
+        query = render(cloud, cam).image.clone()
+    query[:, 10:16, 20:26] = 0.0  # a 6 px defect
+    query[:, 30, 5:40] = 0.0  # a 1 px line: like an edge off by a pixel
+    level = _Level(cloud, cam, query, 48, 0.0, torch.ones(3))
+    share = level.mask_outliers(cam.world_to_cam, threshold=0.2, width=3)
+    weight = level.weight.view(3, 48, 48)[0]
+    assert weight[10:16, 20:26].eq(0).all()  # the blob, dilated by 3 px
+    assert weight[7:19, 17:29].eq(0).all() and weight[6, 23] == 1
+    assert weight[30, 5:40].eq(1).all()  # the line stays
+    assert share == pytest.approx(float(weight.eq(0).float().mean()))
+    r, _ = level.evaluate(cam.world_to_cam)
+    assert r.view(3, 48, 48)[:, 10:16, 20:26].abs().max() == 0  # masked out of the residual
+    clean = _Level(cloud, cam, render(cloud, cam).image.detach(), 48, 0.0, torch.ones(3))
+    assert clean.mask_outliers(cam.world_to_cam, 0.2, 3) == 0.0 and clean.weight is None
+
+
+def test_masking_a_defect_keeps_the_pose():
+    """A dark blob painted on the query pulls the unmasked optimum away from the truth."""
+    cloud = blob_scene()
+    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    truth = se3_exp(torch.tensor([0.02, -0.01, 0.02, 0.03, -0.02, 0.02])) @ start.world_to_cam
+    with torch.no_grad():
+        query = render(cloud, start.with_pose(truth)).image.clone()
+    query[:, 16:26, 14:24] = torch.tensor([0.05, 0.05, 0.4])[:, None, None]
+    config = RefineConfig(levels=(24, 48, 48), iterations=(8, 8, 4), blur_sigma=(1.0, 0.5, 0.0),
+                          jacobians=("flow", "fd", "fd"), outlier_from_level=1)
+    masked = refine(cloud, [start], query, config)
+    plain = refine(cloud, [start], query, replace(config, outlier_from_level=None))
+    err_masked = pose_errors(masked.cam_to_world, torch.linalg.inv(truth))
+    err_plain = pose_errors(plain.cam_to_world, torch.linalg.inv(truth))
+    assert masked.extra["masked_share"] > 0.03
+    assert err_masked[0] < 2e-3 and err_masked[1] < 1e-2, err_masked
+    assert err_plain[1] > 2 * err_masked[1], (err_plain, err_masked)
