@@ -39,6 +39,7 @@ from dataclasses import dataclass, field, replace
 import torch
 import torch.nn.functional as F
 from kornia.filters import gaussian_blur2d, spatial_gradient
+from kornia.morphology import dilation, opening
 from torch import Tensor
 
 from .camera import Camera
@@ -233,9 +234,9 @@ class _Level:
         r, _ = self.evaluate(viewmat)
         h, w = self.camera.height, self.camera.width
         bad = (r.view(3, h, w).abs().amax(0) > threshold).to(r.dtype)[None, None]
-        pad = width // 2
-        opened = F.max_pool2d(-F.max_pool2d(-bad, width, 1, pad), width, 1, pad)
-        blobs = F.max_pool2d(opened, 2 * width + 1, 1, width)[0, 0] > 0
+        square = torch.ones(width, width, dtype=r.dtype, device=r.device)
+        grown = torch.ones(2 * width + 1, 2 * width + 1, dtype=r.dtype, device=r.device)
+        blobs = dilation(opening(bad, square), grown)[0, 0] > 0
         if not blobs.any():
             return 0.0
         self.weight = (~blobs).to(r.dtype).reshape(1, -1).expand(3, -1).reshape(-1)
