@@ -222,21 +222,21 @@ class _Level:
     def residual(self, viewmat: Tensor) -> Tensor:
         return self.evaluate(viewmat)[0]
 
-    def mask_outliers(self, viewmat: Tensor, threshold: float, width: int) -> float:
+    def mask_outliers(self, r: Tensor, threshold: float, width: int) -> float:
         """Give zero weight to blobs where render and query disagree (a defect: a missing
-        brick, a burr, a stain), so that they do not pull the pose.
+        brick, a burr, a stain), so that they do not pull the pose; ``r`` is an unweighted
+        residual from :meth:`evaluate`.
 
         A pixel disagrees when its largest channel difference exceeds ``threshold``; a
         morphological opening with a ``width`` square keeps only the regions at least
         ``width`` px across (misaligned or soft edges give thinner lines), and the blobs
         are dilated by ``width`` px. Returns the share of pixels masked."""
-        self.weight = None
-        r, _ = self.evaluate(viewmat)
         h, w = self.camera.height, self.camera.width
         bad = (r.view(3, h, w).abs().amax(0) > threshold).to(r.dtype)[None, None]
         square = torch.ones(width, width, dtype=r.dtype, device=r.device)
         grown = torch.ones(2 * width + 1, 2 * width + 1, dtype=r.dtype, device=r.device)
         blobs = dilation(opening(bad, square), grown)[0, 0] > 0
+        self.weight = None
         if not blobs.any():
             return 0.0
         self.weight = (~blobs).to(r.dtype).reshape(1, -1).expand(3, -1).reshape(-1)
@@ -286,8 +286,11 @@ class _Level:
 
 @torch.no_grad()
 def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, max_iter: int,
-                   state: dict, jacobian: str) -> tuple[Tensor, float, bool]:
-    """Up to ``max_iter`` LM steps from ``T``; returns (T, cost, converged).
+                   state: dict, jacobian: str, mask_outliers: bool = False
+                   ) -> tuple[Tensor, float, bool, float]:
+    """Up to ``max_iter`` LM steps from ``T``; returns (T, cost, converged, share of the
+    pixels masked). ``mask_outliers``: first mask the defect-like blobs of the residual at
+    ``T`` (:meth:`_Level.mask_outliers`, from the same render).
 
     ``jacobian="flow"`` linearises at each accepted pose (no extra renders) and falls back to
     finite differences for one iteration when its step finds no descent (measured: it
@@ -296,6 +299,11 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
     flow = jacobian == "flow"
     lam = state.get("lambda", config.damping)
     r, out = level.evaluate(w2c @ T)
+    masked = 0.0
+    if mask_outliers:
+        masked = level.mask_outliers(r, config.outlier_threshold, config.outlier_width)
+        if level.weight is not None:
+            r = r * level.weight
     J = level.flow_jacobian(out, w2c) if flow else None
     cost = float(r.pow(2).mean())
     eye6 = torch.eye(6, dtype=torch.float64, device=r.device)
@@ -336,7 +344,7 @@ def _lm_iterations(level: _Level, w2c: Tensor, T: Tensor, config: RefineConfig, 
             converged = True
             break
     state["lambda"] = lam
-    return T, cost, converged
+    return T, cost, converged, masked
 
 
 def _levels_for(config: RefineConfig, side: int) -> list[tuple[int, int, float, str]]:
@@ -372,7 +380,7 @@ def _refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgro
     levels = _levels_for(config, max(starts[0].width, starts[0].height))
     renders = 0
 
-    masked: list[float] = []  # share of pixels masked, per level that masks
+    masked: list[float] = []  # share of pixels masked, per level run
 
     def advance(c: _Candidate, level_index: int, iters: int) -> None:
         """Up to ``iters`` LM iterations of ``c`` at ``levels[level_index]``."""
@@ -381,12 +389,12 @@ def _refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgro
             return
         side, _, sigma, jac = levels[level_index]
         level = _Level(cloud, c.camera, query, side, sigma, background)
-        w2c = c.camera.world_to_cam
-        if config.outlier_from_level is not None and level_index >= config.outlier_from_level:
-            masked.append(level.mask_outliers(w2c @ c.T, config.outlier_threshold,
-                                              config.outlier_width))
+        mask = (config.outlier_from_level is not None
+                and level_index >= config.outlier_from_level)
         c.state["renders"] = renders
-        c.T, c.cost, c.converged = _lm_iterations(level, w2c, c.T, config, iters, c.state, jac)
+        c.T, c.cost, c.converged, share = _lm_iterations(
+            level, c.camera.world_to_cam, c.T, config, iters, c.state, jac, mask)
+        masked.append(share)
         renders += level.renders
 
     # screen every hypothesis briefly at the coarsest level

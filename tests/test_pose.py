@@ -151,10 +151,10 @@ def test_finalists_are_chosen_at_the_second_level(monkeypatch):
     costs = {16: [0.3, 0.2, 0.1, 0.4], 32: [0.9, 0.5, 0.8, 0.0]}
     calls = []
 
-    def fake(level, w2c, T, config, max_iter, state, jacobian):
+    def fake(level, w2c, T, config, max_iter, state, jacobian, mask_outliers=False):
         i = int(w2c[0, 3].item())  # the start's index, planted in its translation
         calls.append((level.camera.width, i))
-        return T, costs.get(level.camera.width, [0.0] * 4)[i], True
+        return T, costs.get(level.camera.width, [0.0] * 4)[i], True, 0.0
 
     monkeypatch.setattr(refine_module, "_lm_iterations", fake)
     cloud = blob_scene(50)
@@ -184,7 +184,7 @@ def test_outlier_mask_keeps_thin_edges_and_drops_blobs():
     query[:, 10:16, 20:26] = 0.0  # a 6 px defect
     query[:, 30, 5:40] = 0.0  # a 1 px line: like an edge off by a pixel
     level = _Level(cloud, cam, query, 48, 0.0, torch.ones(3))
-    share = level.mask_outliers(cam.world_to_cam, threshold=0.2, width=3)
+    share = level.mask_outliers(level.residual(cam.world_to_cam), threshold=0.2, width=3)
     weight = level.weight.view(3, 48, 48)[0]
     assert weight[10:16, 20:26].eq(0).all()  # the blob, dilated by 3 px
     assert weight[7:19, 17:29].eq(0).all() and weight[6, 23] == 1
@@ -193,7 +193,8 @@ def test_outlier_mask_keeps_thin_edges_and_drops_blobs():
     r, _ = level.evaluate(cam.world_to_cam)
     assert r.view(3, 48, 48)[:, 10:16, 20:26].abs().max() == 0  # masked out of the residual
     clean = _Level(cloud, cam, render(cloud, cam).image.detach(), 48, 0.0, torch.ones(3))
-    assert clean.mask_outliers(cam.world_to_cam, 0.2, 3) == 0.0 and clean.weight is None
+    assert clean.mask_outliers(clean.residual(cam.world_to_cam), 0.2, 3) == 0.0
+    assert clean.weight is None
 
 
 def test_masking_a_defect_keeps_the_pose():
