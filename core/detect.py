@@ -36,13 +36,13 @@ class DetectConfig:
     # per-layer feature comparison ("cosine" | "l2", core.score); a calibration records the
     # one its thresholds were derived with, and a calibrated detector uses that one
     feature_distance: str = "cosine"
+    min_side: int = 16  # smaller query images are rejected
+    max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
     def __post_init__(self) -> None:
         if self.feature_distance not in FEATURE_DISTANCES:
             raise ValueError(f"unknown feature distance {self.feature_distance!r}: "
                              f"one of {FEATURE_DISTANCES}")
-    min_side: int = 16  # smaller query images are rejected
-    max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
 
 @dataclass

@@ -7,7 +7,8 @@ Modelled on gsplat's ``rasterization()``; the semantics are those of 3DGS (Kerbl
   wxyz quaternion and ``S = diag(exp(log_scales))``; 2D covariance ``J W Sigma W^T J^T``
   with ``J`` the Jacobian of the perspective projection at ``t`` (``x/z`` and ``y/z`` clamped
   to 1.3 times the half field of view, as 3DGS does) plus the cloud's low-pass
-  ``cloud.low_pass`` (px^2, 0.3 in 3DGS) on the diagonal. ``means2d = (fx x/z + cx, fy y/z + cy)`` in pixels: pixel ``(u, v)`` covers
+  ``cloud.low_pass`` (px^2, 0.3 in 3DGS) on the diagonal.
+  ``means2d = (fx x/z + cx, fy y/z + cy)`` in pixels: pixel ``(u, v)`` covers
   ``[u, u+1) x [v, v+1)`` and has its centre at ``(u + 0.5, v + 0.5)`` (``core.camera``).
 * **Culling.** A Gaussian is dropped (``radii == 0``) when ``z <= NEAR_PLANE``, when its 2D
   covariance is degenerate, or when its ``radius = ceil(3 sqrt(lambda_max))`` box lies off
@@ -623,8 +624,8 @@ def _render_gsplat(cloud: GaussianCloud, camera: Camera, background: Tensor,
     colors, alphas, meta = rasterization(
         cloud.means, cloud.quats, cloud.log_scales.exp(), torch.sigmoid(cloud.opacity_logits),
         cloud.rgb, viewmat[None], K[None], camera.width, camera.height,
-        near_plane=NEAR_PLANE, eps2d=float(cloud.low_pass), packed=False, backgrounds=background[None],
-        render_mode="RGB+D")
+        near_plane=NEAR_PLANE, eps2d=float(cloud.low_pass), packed=False,
+        backgrounds=background[None], render_mode="RGB+D")
     means2d = meta["means2d"][0]  # [N, 2], a view of gsplat's [1, N, 2]
     if means2d.requires_grad:  # hand gsplat's gradient of its [1, N, 2] to the view
         meta["means2d"].register_hook(lambda g: setattr(means2d, "grad", g[0]))

@@ -67,7 +67,8 @@ def error_terms(query: Tensor, render: Tensor, extractor: FeatureExtractor, *,
 
     ``query`` and ``render``: ``[3, H, W]`` or ``[B, 3, H, W]`` in [0, 1] (render clamped)."""
     if feature_distance not in FEATURE_DISTANCES:
-        raise ValueError(f"unknown feature distance {feature_distance!r}: 'l2' or 'cosine'")
+        raise ValueError(f"unknown feature distance {feature_distance!r}: "
+                         f"one of {FEATURE_DISTANCES}")
     q, _ = _as_batch(query, "query", 3)
     r, _ = _as_batch(render, "render", 3)
     if q.shape[0] != r.shape[0]:

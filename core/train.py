@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from .camera import Camera
 from .datasets import View
 from .densify import DensifyConfig, DensifyStrategy
-from .gaussians import GaussianCloud, rgb_to_sh
+from .gaussians import DEFAULT_LOW_PASS, GaussianCloud, rgb_to_sh
 from .loss import photometric_loss, psnr, ssim
 from .raster import render
 
@@ -68,7 +68,7 @@ class TrainConfig:
     def paper(**overrides) -> "TrainConfig":
         """The reference schedule: 30k iterations at full resolution (for a GPU)."""
         cfg = TrainConfig(iterations=30_000, size=800, max_gaussians=1_000_000,
-                          init_points=100_000, eval_every=5000, low_pass=0.3,
+                          init_points=100_000, eval_every=5000, low_pass=DEFAULT_LOW_PASS,
                           densify=DensifyConfig(max_gaussians=1_000_000))
         return cfg.with_overrides(**overrides)
 
@@ -265,6 +265,10 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
     cloud = initial_cloud(train_views, config, generator).to(device)
     initial_psnr = evaluate(cloud, holdout, background)[0] if holdout else None
     params = {k: nn.Parameter(t.contiguous()) for k, t in cloud.tensors().items()}
+
+    def as_cloud(p: dict) -> GaussianCloud:  # the parameters being trained, as a cloud
+        return GaussianCloud(**p, low_pass=config.low_pass)
+
     lrs = {"means": config.lr_means * extent, "log_scales": config.lr_scales,
            "quats": config.lr_quats, "opacity_logits": config.lr_opacity,
            "colors": config.lr_colors}
@@ -285,14 +289,13 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
         if not order:
             order = torch.randperm(len(cams), generator=generator).tolist()
         i = order.pop()
-        out = render(GaussianCloud(**params, low_pass=config.low_pass), cams[i], background)
+        out = render(as_cloud(params), cams[i], background)
         loss = photometric_loss(out.image, images[i], config.ssim_weight)
         loss.backward()
         # evaluate before this step's densification (an opacity reset would spoil it)
         evaluated = holdout and (step % config.eval_every == 0 or step == config.iterations)
         if evaluated:
-            holdout_psnr = evaluate(GaussianCloud(**params, low_pass=config.low_pass).detach(),
-                                    holdout, background)[0]
+            holdout_psnr = evaluate(as_cloud(params).detach(), holdout, background)[0]
             history.append({"iteration": step, "holdout_psnr": holdout_psnr,
                             "gaussians": params["means"].shape[0], "loss": float(loss.detach())})
         strategy.step_post_backward(params, optimizer, out, step, cams[i].width, cams[i].height)
@@ -309,7 +312,7 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
                                    params["means"].shape[0], elapsed,
                                    elapsed / step * (config.iterations - step)))
 
-    final = GaussianCloud(**{k: p.detach() for k, p in params.items()}, low_pass=config.low_pass)
+    final = as_cloud(params).detach()
     alive = _drop_invisible(final)
     p, s = evaluate(alive, holdout, background) if holdout else (None, None)
     return TrainResult(alive, train_views, holdout, p, s, initial_psnr,
