@@ -16,14 +16,14 @@ from fastapi.openapi.utils import get_openapi
 
 from core import __version__
 
-from . import errors
+from .api import errors
+from .api.middleware import RequestContextMiddleware
 from .api.routes import detect, health, jobs, models
-from .jobs import JobManager, JobStore
-from .metrics import Metrics
-from .middleware import RequestContextMiddleware
-from .registry import ModelRegistry
-from .schemas import Problem
+from .api.schemas import Problem
+from .domain.jobs import JobManager, JobStore
+from .domain.registry import ModelRegistry
 from .settings import Settings
+from .telemetry import Metrics
 
 log = logging.getLogger("splatpose.service")
 
@@ -71,7 +71,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def on_model(model_id: str) -> None:
         entry = registry.add(model_id)
         if settings.preload:
-            threading.Thread(target=_preload_one, args=(registry, entry), daemon=True,
+            threading.Thread(target=registry.preload, args=(entry,), daemon=True,
                              name=f"splatpose-load-{model_id}").start()
 
     manager = JobManager(settings, store, on_model, registry.next_version)
@@ -127,12 +127,3 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.openapi = openapi
     return app
-
-
-def _preload_one(registry: ModelRegistry, entry) -> None:
-    try:
-        registry.detector(entry)
-    except errors.Problem as exc:
-        log.warning("model %s: %s", entry.id, exc.detail)
-    except Exception:  # noqa: BLE001
-        log.exception("model %s: detector did not load", entry.id)

@@ -35,8 +35,7 @@ def tiny_class(tmp_path_factory) -> Path:
 
 
 def tiny_train_config(**overrides):
-    from core.densify import DensifyConfig
-    from core.train import TrainConfig
+    from core.training import DensifyConfig, TrainConfig
 
     cfg = TrainConfig(iterations=1200, size=TINY_SIZE, init_points=2500, hull_grid=48,
                       eval_every=400, max_gaussians=8000, holdout_every=20,
@@ -48,8 +47,8 @@ def tiny_train_config(**overrides):
 @pytest.fixture(scope="session")
 def tiny_model(tiny_class, tmp_path_factory):
     """The tiny class trained, indexed and calibrated (shared by the slower tests)."""
-    from core.datasets import load_train_views
-    from core.pipeline import build_model
+    from core.io import load_train_views
+    from core.training import build_model
 
     model = build_model(load_train_views(tiny_class, TINY_SIZE), tiny_train_config())
     directory = tmp_path_factory.mktemp("models") / "tiny"

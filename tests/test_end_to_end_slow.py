@@ -3,12 +3,11 @@ preset at reduced size, then evaluated as ``splatpose eval`` does."""
 
 import pytest
 
-from core.datasets import load_test_items, load_train_views
-from core.detect import Detector
-from core.evaluate import evaluate_detection, evaluate_pose
-from core.pipeline import build_model
+from core.anomaly import Detector
+from core.evaluation import evaluate_detection, evaluate_pose
+from core.io import load_test_items, load_train_views
 from core.synth import SynthConfig, generate_class
-from core.train import TrainConfig
+from core.training import TrainConfig, build_model
 
 pytestmark = pytest.mark.slow
 

@@ -7,11 +7,11 @@ from typing import Annotated
 from fastapi import Depends, Request
 from starlette.datastructures import FormData, UploadFile
 
-from ..errors import Problem, bad_input, unsupported
-from ..jobs import JobManager
-from ..metrics import Metrics
-from ..registry import ModelRegistry
+from ..domain.jobs import JobManager
+from ..domain.registry import ModelRegistry
 from ..settings import Settings
+from ..telemetry import Metrics
+from .errors import Problem, bad_input, unsupported
 
 
 def _settings(request: Request) -> Settings:

@@ -11,23 +11,30 @@ middle of one; detections on different models run side by side.
 from __future__ import annotations
 
 import asyncio
-import math
+import base64
 import time
-from contextlib import nullcontext
 from typing import Optional
 
-import cv2
-import numpy as np
 from fastapi import APIRouter, Query, Request, Response
 from starlette.datastructures import UploadFile
 
-from ...errors import Problem, bad_input, responses, unsupported
-from ...images import check_image, decode, png_base64
-from ...registry import ModelEntry, ModelRegistry, _num, effective_thresholds
-from ...schemas import Detection, Pose
+from ...domain.errors import Busy
+from ...domain.images import check_image
+from ...domain.inspection import Inspection, inspect
+from ...domain.registry import ModelEntry, ModelRegistry
 from ...settings import Settings
-from ..deps import MetricsDep, RegistryDep, SettingsDep, check_fields, media_type, parse_bool, \
-    read_form, text_field
+from ..deps import (
+    MetricsDep,
+    RegistryDep,
+    SettingsDep,
+    check_fields,
+    media_type,
+    parse_bool,
+    read_form,
+    text_field,
+)
+from ..errors import bad_input, responses, unsupported
+from ..schemas import Detection, Pose
 
 router = APIRouter(tags=["detect"])
 IMAGE_TYPES = ("image/png", "image/jpeg", "application/octet-stream")
@@ -59,7 +66,7 @@ _DESCRIPTION = ("Estimates the pose of the image against the model (coarse searc
                 "and the anomaly map as base64 PNGs at the input's resolution, and the time "
                 "per stage (also in the `Server-Timing` header, in milliseconds). "
                 "`include_map=false` / `include_mask=false` leave those out.")
-_RESPONSES = {**responses(400, 404, 409, 413, 415, 422, 501, 503),
+_RESPONSES = {**responses(400, 404, 409, 413, 415, 422, 503),
               200: {"description": "Detection result",
                     "headers": {"Server-Timing": {"description": "stage durations (ms)",
                                                   "schema": {"type": "string"}}}}}
@@ -148,99 +155,35 @@ async def _detect(request: Request, response: Response, entry: ModelEntry, data:
     try:
         await asyncio.wait_for(slots.acquire(), timeout=settings.detect_wait_s)
     except (asyncio.TimeoutError, TimeoutError):
-        raise Problem(503, f"all {settings.detect_concurrency} detection slots stayed busy "
-                           f"for {settings.detect_wait_s:g} s; try again", kind="busy",
-                      headers={"Retry-After": "2"}) from None
+        raise Busy(f"all {settings.detect_concurrency} detection slots stayed busy for "
+                   f"{settings.detect_wait_s:g} s; try again", retry_after_s=2) from None
     loop = asyncio.get_running_loop()
 
-    def work():
+    def work() -> Inspection:
         try:
-            return _run(entry, registry, data, fields["_name"], settings, want_map, want_mask,
-                        time.perf_counter() - start)
+            return inspect(entry, registry, data, fields["_name"], settings,
+                           want_map=want_map, want_mask=want_mask,
+                           waited=time.perf_counter() - start)
         finally:  # released when the work ends, even if the client has gone
             loop.call_soon_threadsafe(slots.release)
 
-    out, timings = await asyncio.to_thread(work)
-    for stage, seconds in timings.items():
+    out = await asyncio.to_thread(work)
+    for stage, seconds in out.timings.items():
         metrics.stages.labels(stage).observe(seconds)
-    metrics.detections.labels(out["label"]).inc()
+    metrics.detections.labels(out.label).inc()
     response.headers["Server-Timing"] = ", ".join(
-        f"{k};dur={v * 1000:.1f}" for k, v in timings.items())
-    return Detection(**out, timings=timings,
-                     request_id=getattr(request.state, "request_id", None))
+        f"{k};dur={v * 1000:.1f}" for k, v in out.timings.items())
+    return Detection(
+        model_id=out.model_id, product=out.product, version=out.version, score=out.score,
+        normalized_score=out.normalized_score, label=out.label,
+        image_threshold=out.image_threshold, pixel_threshold=out.pixel_threshold,
+        width=out.width, height=out.height,
+        pose=Pose(cam_to_world=out.cam_to_world, quaternion_wxyz=out.quaternion_wxyz,
+                  translation=out.translation),
+        anomalous_fraction=out.anomalous_fraction, anomaly_map_max=out.anomaly_map_max,
+        mask_png=_b64(out.mask_png), anomaly_map_png=_b64(out.anomaly_map_png),
+        timings=out.timings, request_id=getattr(request.state, "request_id", None))
 
 
-def _run(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
-         settings: Settings, want_map: bool, want_mask: bool, waited: float):
-    t0 = time.perf_counter()
-    image = decode(data, name)
-    t_decode = time.perf_counter() - t0
-    det = registry.detector(entry)
-    t1 = time.perf_counter()
-    lock = entry.detect_lock if settings.serialize_per_model else nullcontext()
-    with lock:
-        t_locked = time.perf_counter()
-        try:
-            result = det.detect(image)
-        except ValueError as exc:
-            raise bad_input(f"{name}: {exc}", kind="invalid-image") from exc
-        image_threshold, pixel_threshold = effective_thresholds(det)
-    t2 = time.perf_counter()
-    h, w = int(image.shape[1]), int(image.shape[2])
-    amap = _as_hw(result.anomaly_map, h, w, cv2.INTER_LINEAR).astype(np.float32)
-    mask = _as_hw(result.mask, h, w, cv2.INTER_NEAREST).astype(bool)
-    finite = amap[np.isfinite(amap)]
-    vmax = float(finite.max()) if finite.size else 0.0
-    out = {
-        "model_id": entry.id, "product": entry.product, "version": entry.version,
-        "score": float(result.score), "normalized_score": _num(result.normalized_score),
-        "label": str(result.label), "image_threshold": _num(image_threshold),
-        "pixel_threshold": _num(pixel_threshold), "width": w, "height": h,
-        "pose": _pose(result),
-        "anomalous_fraction": float(mask.mean()) if mask.size else 0.0,
-        "anomaly_map_max": vmax,
-        "mask_png": png_base64(mask.astype(np.uint8) * 255) if want_mask else None,
-        "anomaly_map_png": None,
-    }
-    if want_map:
-        scaled = np.nan_to_num(amap / vmax if vmax > 0 else np.zeros_like(amap), nan=0.0)
-        out["anomaly_map_png"] = png_base64((np.clip(scaled, 0, 1) * 255 + 0.5).astype(np.uint8))
-    t3 = time.perf_counter()
-
-    timings = {k: float(v) for k, v in (getattr(result, "timings", None) or {}).items()
-               if isinstance(v, (int, float)) and math.isfinite(v)}
-    if "total" in timings:
-        timings["detect"] = timings.pop("total")
-    timings["decode"] = timings.get("decode", 0.0) + t_decode
-    timings["load"] = t1 - t0 - t_decode
-    timings["wait"] = waited + (t_locked - t1)
-    timings["encode"] = t3 - t2
-    timings["total"] = waited + (t3 - t0)
-    return out, {k: round(v, 6) for k, v in timings.items()}
-
-
-def _as_hw(t, h: int, w: int, interp: int) -> np.ndarray:
-    a = t.detach().cpu().numpy() if hasattr(t, "detach") else np.asarray(t)
-    a = np.squeeze(a)
-    if a.ndim != 2:
-        raise Problem(500, f"detector returned a map of shape {a.shape}", kind="internal-error")
-    if a.shape != (h, w):
-        a = cv2.resize(a.astype(np.float32), (w, h), interpolation=interp)
-    return a
-
-
-def _pose(result) -> Pose:
-    import torch
-
-    c2w = torch.as_tensor(result.cam_to_world, dtype=torch.float64).reshape(4, 4)
-    q = getattr(result, "quaternion_wxyz", None)
-    if q is None:
-        from core.se3 import rotation_to_quaternion
-
-        q = rotation_to_quaternion(c2w[:3, :3])
-    t = getattr(result, "translation", None)
-    if t is None:
-        t = c2w[:3, 3]
-    return Pose(cam_to_world=c2w.tolist(),
-                quaternion_wxyz=[float(x) for x in torch.as_tensor(q).reshape(4)],
-                translation=[float(x) for x in torch.as_tensor(t).reshape(3)])
+def _b64(png: bytes | None) -> str | None:
+    return None if png is None else base64.b64encode(png).decode("ascii")

@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from ...errors import Problem, responses
-from ...schemas import Health
 from ..deps import MetricsDep, RegistryDep
+from ..errors import Problem, responses
+from ..schemas import Health
 
 router = APIRouter()
 

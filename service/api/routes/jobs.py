@@ -6,9 +6,9 @@ from typing import Optional
 
 from fastapi import APIRouter, Query, Response
 
-from ...errors import responses
-from ...schemas import Job, JobList, JobStatus
 from ..deps import JobsDep
+from ..errors import responses
+from ..schemas import Job, JobList, JobStatus
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 

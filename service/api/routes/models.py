@@ -3,23 +3,37 @@
 from __future__ import annotations
 
 import asyncio
-import os
-import shutil
-from contextlib import ExitStack
 from typing import Optional
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from ...errors import Problem, bad_input, responses
-from ...jobs import new_id
-from ...registry import ModelEntry, ModelRegistry, _num
-from ...schemas import (PRODUCT_PATTERN, Job, Model, ModelList, ModelPatch, Thresholds,
-                        TrainingOptions)
-from ...uploads import extract_archive, parse_transforms, stage_images, validate_views
-from ..deps import (JobsDep, RegistryDep, SettingsDep, check_fields, read_form,
-                    require_json, require_multipart, text_field)
+from core.io.jsonio import json_number
+
+from ...domain.errors import NotFound
+from ...domain.intake import TrainingRequest, submit_training
+from ...domain.registry import ModelEntry, ModelRegistry
+from ..deps import (
+    JobsDep,
+    RegistryDep,
+    SettingsDep,
+    check_fields,
+    read_form,
+    require_json,
+    require_multipart,
+    text_field,
+)
+from ..errors import Problem, bad_input, responses
+from ..schemas import (
+    PRODUCT_PATTERN,
+    Job,
+    Model,
+    ModelList,
+    ModelPatch,
+    Thresholds,
+    TrainingOptions,
+)
 
 router = APIRouter(prefix="/models", tags=["models"])
 
@@ -72,8 +86,9 @@ def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
                  status="error" if entry.error or (entry.load_error and entry.detector is None)
                  else "ready",
                  loaded=entry.detector is not None, error=entry.error or entry.load_error,
-                 gaussians=t.get("gaussians"), training_psnr=_num(t.get("holdout_psnr")),
-                 training_ssim=_num(t.get("holdout_ssim")), training_seconds=_num(t.get("seconds")),
+                 gaussians=t.get("gaussians"), training_psnr=json_number(t.get("holdout_psnr")),
+                 training_ssim=json_number(t.get("holdout_ssim")),
+                 training_seconds=json_number(t.get("seconds")),
                  iterations=t.get("iterations"), views=views, size=cfg.get("size"),
                  thresholds=Thresholds(**registry.thresholds(entry)),
                  job_id=meta.get("job_id"))
@@ -105,81 +120,45 @@ async def create_model(request: Request, response: Response, settings: SettingsD
 
 
 async def _create(form, settings, jobs):
-    with ExitStack() as stack:
-        check_fields(form, {"images", "transforms", "archive", *OPTION_FIELDS})
-        raw = {k: v for k in OPTION_FIELDS if (v := text_field(form, k)) not in (None, "")}
-        try:
-            options = TrainingOptions.model_validate(raw)
-        except ValidationError as exc:
-            errors = [{"field": ".".join(map(str, e["loc"])) or "request", "message": e["msg"]}
-                      for e in exc.errors()]
-            raise Problem(422, "; ".join(f"{e['field']}: {e['message']}" for e in errors),
-                          kind="invalid-input", title="Invalid input",
-                          extra={"errors": errors}) from exc
-        config = _train_config(options)
-
-        archives = form.getlist("archive")
-        images = form.getlist("images")
-        transforms = form.getlist("transforms")
-        if archives and (images or transforms):
-            raise bad_input("send either 'archive' or 'images' + 'transforms', not both")
-        if not archives and not (images and transforms):
-            missing = "transforms" if images else "images" if transforms else None
-            raise bad_input(f"missing '{missing}'" if missing else
-                            "no data: send 'images' (the views) with 'transforms' (their "
-                            "poses), or one 'archive' of a dataset folder",
-                            kind="missing-poses" if missing == "transforms" else "invalid-input")
-        if len(archives) > 1 or len(transforms) > 1:
-            raise bad_input("send one 'archive' or one 'transforms'")
-
-        rsv = None
-        if options.product:
-            rsv = stack.enter_context(jobs.reserve(options.product))
-        tmp = jobs.store.uploads / f".tmp-{new_id()}"
-        stack.callback(shutil.rmtree, tmp, True)
-
-        if archives:
-            archive = archives[0]
-            if not isinstance(archive, UploadFile):
-                raise bad_input("'archive' must be a file part")
-            staged = await asyncio.to_thread(extract_archive, archive.file, archive.filename,
-                                             tmp, settings)
-        else:
-            t = transforms[0]
-            meta = parse_transforms(await t.read() if isinstance(t, UploadFile) else t)
-            uploads = []
-            for f in images:
-                if not isinstance(f, UploadFile):
-                    raise bad_input("'images' must be file parts")
-                uploads.append((f.filename or "", await f.read()))
-            staged = await asyncio.to_thread(stage_images, meta, uploads, tmp / "data",
-                                             settings)
-        if rsv is None:
-            rsv = stack.enter_context(jobs.reserve(staged.product_hint or "product"))
-        n_views = await asyncio.to_thread(validate_views, staged.root, config.size,
-                                          settings.min_views)
-        target = jobs.store.upload_dir(rsv.job_id)
-        target.mkdir(parents=True)
-        os.replace(staged.root, target / "data")
-        summary = {"preset": options.preset, "size": config.size,
-                   "iterations": config.iterations, "max_gaussians": config.max_gaussians,
-                   "seed": config.seed}
-        return jobs.submit(rsv, views=n_views, source=staged.source, config=summary,
-                           train_config=config.to_dict())
-
-
-def _train_config(options: TrainingOptions):
-    from core.train import TrainConfig
-
+    """The form's HTTP checks; staging, validation and queueing are the domain's."""
+    check_fields(form, {"images", "transforms", "archive", *OPTION_FIELDS})
+    raw = {k: v for k in OPTION_FIELDS if (v := text_field(form, k)) not in (None, "")}
     try:
-        cfg = TrainConfig.preset(options.preset, size=options.size,
-                                 iterations=options.iterations,
-                                 max_gaussians=options.max_gaussians, seed=options.seed)
-    except (TypeError, ValueError) as exc:
-        raise bad_input(f"training settings: {exc}") from exc
-    if cfg.init_points > cfg.max_gaussians:  # never start above the cap
-        cfg = cfg.with_overrides(init_points=cfg.max_gaussians)
-    return cfg
+        options = TrainingOptions.model_validate(raw)
+    except ValidationError as exc:
+        errors = [{"field": ".".join(map(str, e["loc"])) or "request", "message": e["msg"]}
+                  for e in exc.errors()]
+        raise Problem(422, "; ".join(f"{e['field']}: {e['message']}" for e in errors),
+                      kind="invalid-input", title="Invalid input",
+                      extra={"errors": errors}) from exc
+    request = TrainingRequest(**options.model_dump())
+    archives = form.getlist("archive")
+    images = form.getlist("images")
+    transforms = form.getlist("transforms")
+    if archives and (images or transforms):
+        raise bad_input("send either 'archive' or 'images' + 'transforms', not both")
+    if not archives and not (images and transforms):
+        missing = "transforms" if images else "images" if transforms else None
+        raise bad_input(f"missing '{missing}'" if missing else
+                        "no data: send 'images' (the views) with 'transforms' (their "
+                        "poses), or one 'archive' of a dataset folder",
+                        kind="missing-poses" if missing == "transforms" else "invalid-input")
+    if len(archives) > 1 or len(transforms) > 1:
+        raise bad_input("send one 'archive' or one 'transforms'")
+    if archives:
+        if not isinstance(archives[0], UploadFile):
+            raise bad_input("'archive' must be a file part")
+        return await asyncio.to_thread(submit_training, jobs, settings, request,
+                                       archive=(archives[0].file, archives[0].filename))
+    t = transforms[0]
+    raw_transforms = await t.read() if isinstance(t, UploadFile) else t
+    uploads = []
+    for f in images:
+        if not isinstance(f, UploadFile):
+            raise bad_input("'images' must be file parts")
+        uploads.append((f.filename or "", await f.read()))
+    return await asyncio.to_thread(submit_training, jobs, settings, request,
+                                   transforms=raw_transforms, images=uploads)
 
 
 @router.get("", response_model=ModelList, summary="List product models",
@@ -202,7 +181,7 @@ async def get_model(model_id: str, registry: RegistryDep) -> Model:
                           "values; `sensitivity` (0..1) is passed to the detector's "
                           "`set_thresholds`. `null` goes back to the calibration. Persisted "
                           "in the model's `model.json`.",
-              responses=responses(404, 409, 415, 422, 501))
+              responses=responses(404, 409, 415, 422))
 async def patch_model(model_id: str, body: ModelPatch, registry: RegistryDep,
                       _: None = Depends(require_json)) -> Model:
     entry = registry.get(model_id)
@@ -234,8 +213,8 @@ async def get_cloud(model_id: str, registry: RegistryDep) -> Response:
     try:
         data = await asyncio.to_thread((entry.path / "cloud.ply").read_bytes)
     except OSError as exc:
-        raise Problem(404, f"model {model_id} has no cloud.ply ({exc.strerror})",
-                      kind="model-not-found") from exc
+        raise NotFound(f"model {model_id} has no cloud.ply ({exc.strerror})",
+                       kind="model-not-found") from exc
     name = f"{entry.product}-v{entry.version}.ply"
     return Response(data, media_type="application/octet-stream",
                     headers={"Content-Disposition": f'attachment; filename="{name}"'})

@@ -1,0 +1,1 @@
+"""The subcommands of ``splatpose``, one module each (``add_arguments`` and ``run``)."""

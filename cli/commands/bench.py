@@ -1,0 +1,85 @@
+"""``splatpose bench raster|mad``: the benchmarks of :mod:`core.evaluation`.
+
+``raster``: the rasterizer's speed and memory on a compact object-centred scene.
+``mad``: train and evaluate every class of a MAD-layout root; the MAD-style table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from core.evaluation.bench_mad import bench_mad, markdown_table
+from core.evaluation.bench_raster import RASTER_COUNTS, RASTER_SIZES, bench_raster
+from core.training import TrainConfig
+
+from ..main import UserError, positive_int
+from .eval import log
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        values = [int(float(t)) for t in text.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers like '64,128', got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive numbers, got {text!r}")
+    return values
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("benchmark", choices=["raster", "mad"], help="which benchmark")
+    parser.add_argument("--json", action="store_true", help="raster: print one JSON object")
+    g = parser.add_argument_group("raster")
+    g.add_argument("--runs", type=positive_int, default=5,
+                   help="timed runs per case, after one warm-up (median reported)")
+    g.add_argument("--bench-threads", dest="bench_threads", type=positive_int, default=2,
+                   help="torch threads while timing (default 2)")
+    g.add_argument("--sizes", type=_ints, default=list(RASTER_SIZES),
+                   help="square image sizes in pixels, e.g. '64,128' (default 64,128,200,400)")
+    g.add_argument("--counts", type=_ints, default=list(RASTER_COUNTS),
+                   help="numbers of Gaussians, e.g. '2000,10000' (default 2k,10k,30k,100k)")
+    g.add_argument("--backend", default="torch", help="rasterizer backend (default torch)")
+    g.add_argument("--device", default="cpu", help="device (default cpu)")
+    g.add_argument("--omp-passive", action="store_true",
+                   help="run the cases with OMP_WAIT_POLICY=PASSIVE (OpenMP threads sleep "
+                        "instead of spinning while they wait: far faster when other processes "
+                        "compete for the cores; needs the default subprocess per case)")
+    g.add_argument("--in-process", action="store_true",
+                   help="run every case in this process (faster; later cases reuse memory the "
+                        "allocator kept). By default each case runs in a fresh subprocess. "
+                        "peak_rss_mb: on Linux the peak resident memory of the process during "
+                        "the case alone (VmHWM reset through /proc/self/clear_refs before it; "
+                        "'baseline_rss_mb' is the resident memory before, interpreter and "
+                        "torch included); elsewhere the subprocess's whole peak, or in-process "
+                        "the growth of the peak during the case")
+    m = parser.add_argument_group("mad")
+    m.add_argument("data_root", nargs="?", help="mad: a folder of MAD-layout classes")
+    m.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="mad: training preset")
+    m.add_argument("--iterations", type=positive_int, help="mad: override the preset's iterations")
+    m.add_argument("--limit", type=positive_int, help="mad: test images per class (evenly spaced)")
+    m.add_argument("--models-dir", help="mad: where to write models (default DATA_ROOT-models)")
+    m.add_argument("--reuse", action="store_true", help="mad: reuse models already trained there")
+    m.add_argument("--quiet", action="store_true", help="mad: no per-image lines")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.benchmark == "raster":
+        result = bench_raster(args.sizes, args.counts, runs=args.runs, backend=args.backend,
+                              device=args.device, threads=args.bench_threads,
+                              in_process=args.in_process, omp_passive=args.omp_passive,
+                              log=None if args.json else lambda s: print(s, flush=True))
+        if args.json:
+            print(json.dumps(result))
+        return 0
+    if not args.data_root:
+        raise UserError("bench mad needs DATA_ROOT, a folder of MAD-layout classes")
+    root = Path(args.data_root)
+    models = Path(args.models_dir) if args.models_dir else root.parent / f"{root.name}-models"
+    config = TrainConfig.preset(args.preset, iterations=args.iterations)
+    result = bench_mad(root, models, config, limit=args.limit, reuse=args.reuse, log=log,
+                       log_images=not args.quiet)
+    print(markdown_table(result["classes"], result["mean"]))
+    print(json.dumps({"preset": args.preset, **result}))
+    return 0

@@ -1,0 +1,59 @@
+"""``splatpose train DATASET_DIR --out MODEL_DIR``: fit a product model from posed views."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from core.io import load_train_views
+from core.training import TrainConfig, TrainProgress, build_model
+
+from ..main import existing_path, non_negative_int, positive_int
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", type=existing_path,
+                   help="a MAD-Sim class folder or a NeRF-synthetic scene folder")
+    p.add_argument("--out", required=True, help="model directory to write")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
+    p.add_argument("--size", type=positive_int, help="working resolution in pixels")
+    p.add_argument("--iterations", type=positive_int)
+    p.add_argument("--max-gaussians", type=positive_int)
+    p.add_argument("--seed", type=non_negative_int)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="skip the retrieval index and threshold calibration (no detection)")
+    p.add_argument("--json", action="store_true", help="print the model metadata as JSON")
+
+
+def progress_bar(p: TrainProgress) -> None:
+    if p.stage != "train":
+        sys.stderr.write(f"{p.stage}: running detection on the held-out views...\n")
+        return
+    width = 30
+    done = int(width * p.fraction)
+    psnr = f"{p.holdout_psnr:5.2f} dB" if p.holdout_psnr is not None else "   -    "
+    sys.stderr.write(f"\r[{'#' * done}{'.' * (width - done)}] {p.iteration}/{p.iterations} "
+                     f"loss {p.loss:.4f} psnr {psnr} gaussians {p.gaussians} "
+                     f"{p.elapsed_s:5.0f}s eta {p.eta_s:4.0f}s")
+    if p.iteration == p.iterations:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def run(args: argparse.Namespace) -> int:
+    config = TrainConfig.preset(args.preset, size=args.size, iterations=args.iterations,
+                                max_gaussians=args.max_gaussians, seed=args.seed)
+    views = load_train_views(args.dataset, config.size)
+    model = build_model(views, config, progress=progress_bar, device=args.device,
+                        calibrate_model=not args.no_calibrate)
+    model.save(args.out)
+    meta = model.metadata
+    if args.json:
+        print(json.dumps(meta, indent=2))
+    else:
+        t = meta["training"]
+        print(f"wrote {args.out}: {t['gaussians']} Gaussians, held-out PSNR "
+              f"{t['holdout_psnr']:.2f} dB, SSIM {t['holdout_ssim']:.4f}, {t['seconds']:.0f} s")
+    return 0

@@ -1,0 +1,239 @@
+"""The detector: one loaded product model turns one image into a result.
+
+Stages (each timed): decode (when given bytes), coarse pose search, fine refinement, and
+scoring (render at the refined pose, feature comparison, threshold). Everything a query
+needs (cloud, views, descriptors, feature extractor, thresholds) is loaded once and
+reused; ``detect`` is safe to call from several threads at once (it only reads shared
+state; the lazily filled SIFT cache of the coarse search is guarded by a lock).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..io.images import decode_image, resize_image
+from ..io.model_dir import ProductModel
+from ..pose import CoarseConfig, CoarseSearch, PoseResult, RefineConfig, refine
+from ..splat.raster import render
+from .features import FeatureExtractor
+from .score import FEATURE_DISTANCES, combine_terms, error_terms, resize_map
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    coarse: CoarseConfig = field(default_factory=CoarseConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    score_size: int = 224
+    blur_sigma: float = 4.0
+    # per-layer feature comparison ("cosine" | "l2", core.score); a calibration records the
+    # one its thresholds were derived with, and a calibrated detector uses that one
+    feature_distance: str = "cosine"
+    min_side: int = 16  # smaller query images are rejected
+    max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
+
+    def __post_init__(self) -> None:
+        if self.feature_distance not in FEATURE_DISTANCES:
+            raise ValueError(f"unknown feature distance {self.feature_distance!r}: "
+                             f"one of {FEATURE_DISTANCES}")
+
+
+@dataclass
+class DetectionResult:
+    score: float  # raw image score (max of the anomaly map)
+    normalized_score: float  # 0..1, the image threshold at 0.5
+    label: str  # "normal" | "anomalous"
+    anomaly_map: Tensor  # [H, W] float32 at the input's resolution
+    mask: Tensor  # [H, W] bool at the input's resolution
+    pose: PoseResult
+    timings: dict[str, float]  # seconds: decode, coarse, refine, score, total
+    render: Tensor | None = None  # [3, h, w] the anomaly-free render at the working size
+
+    @property
+    def cam_to_world(self) -> Tensor:
+        return self.pose.cam_to_world
+
+    @property
+    def quaternion_wxyz(self) -> Tensor:
+        return self.pose.quaternion_wxyz
+
+    @property
+    def translation(self) -> Tensor:
+        return self.pose.translation
+
+
+def normalize_score(score: float, threshold: float, low: float, high: float) -> float:
+    """anomalib's min-max normalisation around the threshold: ``0.5 + (s - t) / (hi - lo)``
+    clipped to [0, 1], with ``lo, hi`` the calibration scores' range."""
+    spread = max(high - low, 1e-12) if high > low else max(abs(threshold), 1e-12)
+    return float(min(1.0, max(0.0, 0.5 + (score - threshold) / spread)))
+
+
+class Detector:
+    def __init__(self, model: ProductModel, extractor: FeatureExtractor | None = None,
+                 config: DetectConfig | None = None, device: str | torch.device = "cpu"):
+        self.model = model
+        self.config = config or DetectConfig()
+        self.device = torch.device(device)
+        self.extractor = extractor or FeatureExtractor.shared(device=self.device)
+        self.cloud = model.cloud.to(self.device)
+        if not model.train_views:
+            raise ValueError("the model has no training views")
+        descriptors = model.extras.get("descriptors")
+        if descriptors is None or descriptors.shape[0] != len(model.train_views):
+            descriptors = CoarseSearch.describe(model.train_views, self.extractor)
+            model.extras["descriptors"] = descriptors
+        self.coarse = CoarseSearch(model.train_views, descriptors, self.extractor,
+                                   self.config.coarse)
+        self._coarse_lock = threading.Lock()
+        self.background = torch.ones(3, device=self.device)
+        cam = model.train_views[0].camera
+        self.working_size = (cam.width, cam.height)
+        self.apply_calibration(model.metadata.get("calibration", {}))
+
+    def apply_calibration(self, cal: dict) -> None:
+        """Use the calibration metadata ``cal`` (``core.calibrate``; ``{}``: uncalibrated)
+        and store it in the model's metadata."""
+        if cal:
+            self.model.metadata["calibration"] = cal
+        self.image_threshold = cal.get("image_threshold")
+        self.pixel_threshold = cal.get("pixel_threshold")
+        self.sensitivity = float(cal.get("sensitivity", 0.5))
+        # calibrations from before the option existed were made with the paper's l2
+        self.feature_distance = (cal.get("feature_distance", "l2") if cal
+                                 else self.config.feature_distance)
+        self._score_range = (cal.get("score_min", 0.0), cal.get("score_max", 0.0))
+        # weights of the map's terms (RGB, then each feature layer); None: the paper's 1s
+        self.term_weights: list[float] | None = cal.get("term_weights")
+
+    @staticmethod
+    def load(model_dir: str | Path, device: str = "cpu",
+             extractor: FeatureExtractor | None = None,
+             config: DetectConfig | None = None) -> Detector:
+        return Detector(ProductModel.load(model_dir), extractor, config, device)
+
+    # --- thresholds -------------------------------------------------------------------------
+    @property
+    def calibrated(self) -> bool:
+        return self.image_threshold is not None and self.pixel_threshold is not None
+
+    def effective_thresholds(self) -> tuple[float, float]:
+        """(image, pixel) thresholds after sensitivity: 0.5 leaves them as calibrated,
+        1 halves them, 0 doubles them."""
+        if not self.calibrated:
+            raise RuntimeError("the model has no calibrated thresholds")
+        f = 2.0 ** (1.0 - 2.0 * self.sensitivity)
+        return self.image_threshold * f, self.pixel_threshold * f
+
+    def set_thresholds(self, image_threshold: float | None = None,
+                       pixel_threshold: float | None = None,
+                       sensitivity: float | None = None) -> None:
+        for name, value in (("image_threshold", image_threshold),
+                            ("pixel_threshold", pixel_threshold)):
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be positive, got {value}")
+        if sensitivity is not None and not 0.0 <= sensitivity <= 1.0:
+            raise ValueError(f"sensitivity must lie in [0, 1], got {sensitivity}")
+        cal = self.model.metadata.setdefault("calibration", {})
+        cal.setdefault("feature_distance", self.feature_distance)
+        if image_threshold is not None:
+            self.image_threshold = cal["image_threshold"] = float(image_threshold)
+        if pixel_threshold is not None:
+            self.pixel_threshold = cal["pixel_threshold"] = float(pixel_threshold)
+        if sensitivity is not None:
+            self.sensitivity = cal["sensitivity"] = float(sensitivity)
+
+    # --- stages -------------------------------------------------------------------------------
+    def working_image(self, image: Tensor) -> Tensor:
+        """``image [3, H, W]`` checked (RGB, large enough, the views' aspect) and resized
+        to the working size; ``ValueError`` otherwise."""
+        if image.dim() != 3 or image.shape[0] != 3:
+            raise ValueError(f"expected an RGB image [3, H, W], got {tuple(image.shape)}")
+        h, w = image.shape[-2:]
+        if min(h, w) < self.config.min_side:
+            raise ValueError(f"image is {w}x{h} px; at least {self.config.min_side} px per side")
+        ww, wh = self.working_size
+        if abs((w / h) / (ww / wh) - 1) > self.config.max_aspect_change:
+            raise ValueError(f"image is {w}x{h} px, but this model's views have the aspect "
+                             f"{ww}:{wh}")
+        return resize_image(image.to(self.device, torch.float32), ww, wh).clamp(0, 1)
+
+    def estimate_pose(self, query: Tensor) -> tuple[PoseResult, dict[str, float]]:
+        """Pose of ``query`` at the working size: coarse search, then refinement."""
+        t0 = time.perf_counter()
+        with self._coarse_lock:
+            hyps = self.coarse.search(query)
+        t1 = time.perf_counter()
+        pose = refine(self.cloud, [h.camera for h in hyps], query, self.config.refine,
+                      self.background)
+        pose.diagnostics.coarse_view = hyps[pose.hypothesis].view_index
+        pose.diagnostics.coarse_world_to_cam = hyps[pose.hypothesis].camera.world_to_cam
+        return pose, {"coarse": t1 - t0, "refine": time.perf_counter() - t1}
+
+    @torch.no_grad()
+    def error_terms(self, query: Tensor, pose: PoseResult) -> tuple[Tensor, Tensor]:
+        """Unweighted map terms ``[1, 1 + L, S, S]`` of ``query`` (working size) against the
+        render at ``pose``, and that render ``[3, h, w]``."""
+        cam = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
+        rendered = render(self.cloud, cam.to(self.device), self.background).image.clamp(0, 1)
+        return error_terms(query, rendered, self.extractor, size=self.config.score_size,
+                           feature_distance=self.feature_distance), rendered
+
+    def combine(self, terms: Tensor, weights: list[float] | None = None) -> Tensor:
+        """Anomaly map ``[S, S]`` from the terms, with ``weights`` (RGB, then each layer;
+        default the calibrated ones, or the paper's 1s when uncalibrated)."""
+        w = self.term_weights if weights is None else weights
+        return combine_terms(terms, 1.0 if w is None else w[0], None if w is None else w[1:],
+                             self.config.blur_sigma)[0]
+
+    def score(self, query: Tensor, pose: PoseResult) -> tuple[Tensor, Tensor]:
+        """Anomaly map ``[S, S]`` of ``query`` (working size) against the render at
+        ``pose``, and that render ``[3, h, w]``."""
+        terms, rendered = self.error_terms(query, pose)
+        return self.combine(terms), rendered
+
+    def detect(self, image: Tensor, *, decode_seconds: float = 0.0) -> DetectionResult:
+        """One image ``[3, H, W]`` in [0, 1], any size of the views' aspect."""
+        t0 = time.perf_counter()
+        h, w = image.shape[-2:]
+        query = self.working_image(image)
+        pose, timings = self.estimate_pose(query)
+        t1 = time.perf_counter()
+        amap, rendered = self.score(query, pose)
+        score = float(amap.max())
+        full_map = resize_map(amap, (h, w)).cpu()
+        if self.calibrated:
+            image_thr, pixel_thr = self.effective_thresholds()
+            label = "anomalous" if score > image_thr else "normal"
+            mask = full_map > pixel_thr
+            norm = normalize_score(score, image_thr, *self._score_range)
+        else:  # an uncalibrated model still reports raw scores
+            label, mask, norm = "uncalibrated", torch.zeros_like(full_map, dtype=torch.bool), float("nan")
+        timings["score"] = time.perf_counter() - t1
+        timings["decode"] = decode_seconds
+        timings["total"] = time.perf_counter() - t0 + decode_seconds
+        return DetectionResult(score, norm, label, full_map, mask, pose, timings, rendered)
+
+    @torch.no_grad()
+    def detect_without_pose(self, image: Tensor) -> tuple[float, Tensor]:
+        """The no-pose baseline: (score, map ``[H, W]``) of the query against the most
+        similar training image by descriptor, without pose refinement or rendering."""
+        h, w = image.shape[-2:]
+        query = self.working_image(image)
+        sims = self.coarse.descriptors @ self.extractor.global_descriptor(query[None]).cpu()[0]
+        nearest = self.model.train_views[int(sims.argmax())].image.to(self.device)
+        amap = self.combine(error_terms(query, nearest, self.extractor,
+                                        size=self.config.score_size,
+                                        feature_distance=self.feature_distance))
+        return float(amap.max()), resize_map(amap, (h, w)).cpu()
+
+    def detect_bytes(self, data: bytes) -> DetectionResult:
+        """Decode a PNG/JPEG (``ValueError`` when it cannot be decoded) and detect."""
+        t0 = time.perf_counter()
+        image = decode_image(data)
+        return self.detect(image, decode_seconds=time.perf_counter() - t0)

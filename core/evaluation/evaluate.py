@@ -1,0 +1,112 @@
+"""Evaluation of a detector on a test set: pose accuracy (when true poses are known) and
+MAD-style detection metrics. The ``eval-pose`` and ``eval`` commands print these."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from ..geometry.se3 import pose_errors
+from ..io.views import TestItem
+from .metrics import aupro, f1_at_threshold, image_auroc, pixel_auroc
+
+SUCCESS_ROTATION_RAD = 0.05
+SUCCESS_TRANSLATION = 0.05
+
+
+def _mean(xs):
+    return float(statistics.fmean(xs)) if xs else float("nan")
+
+
+def _median(xs):
+    return float(statistics.median(xs)) if xs else float("nan")
+
+
+def subset(items, limit):
+    """``limit`` items spread evenly over ``items`` (all when ``limit`` is None)."""
+    if limit and limit < len(items):
+        step = len(items) / limit
+        return [items[int(i * step)] for i in range(limit)]
+    return items
+
+
+def evaluate_pose(detector, items: list[TestItem],
+                  log: Callable[[str], None] | None = None) -> dict:
+    """Estimate each item's pose without its truth, then compare with ``item.camera``."""
+    items = [it for it in items if it.camera is not None]
+    if not items:
+        raise ValueError("no test item has a known pose to compare with")
+    rot, trans, c_rot, c_trans, secs, renders = [], [], [], [], [], []
+    for k, it in enumerate(items):
+        t0 = time.perf_counter()
+        query = detector.working_image(it.image)
+        pose, _ = detector.estimate_pose(query)
+        secs.append(time.perf_counter() - t0)
+        truth = it.camera.cam_to_world
+        r, t = pose_errors(pose.cam_to_world, truth)
+        coarse = torch.linalg.inv(pose.diagnostics.coarse_world_to_cam.double())
+        cr, ct = pose_errors(coarse, truth)
+        rot.append(r), trans.append(t), c_rot.append(cr), c_trans.append(ct)
+        renders.append(pose.renders)
+        if log:
+            log(f"{k + 1}/{len(items)} {it.name}: rot {r:.4f} rad, trans {t:.4f} "
+                f"(coarse {cr:.3f} / {ct:.3f}), {pose.renders} renders, {secs[-1]:.2f} s")
+    ok = [r < SUCCESS_ROTATION_RAD and t < SUCCESS_TRANSLATION for r, t in zip(rot, trans)]
+    return {
+        "queries": len(items),
+        "translation_error_mean": _mean(trans),
+        "translation_error_median": _median(trans),
+        "rotation_error_mean_rad": _mean(rot),
+        "rotation_error_median_rad": _median(rot),
+        "success_rate": sum(ok) / len(ok),
+        "coarse_translation_error_mean": _mean(c_trans),
+        "coarse_rotation_error_mean_rad": _mean(c_rot),
+        "seconds_per_query_median": _median(secs),
+        "renders_per_query_median": _median(renders),
+    }
+
+
+def evaluate_detection(detector, items: list[TestItem],
+                       log: Callable[[str], None] | None = None,
+                       keep: Callable[[TestItem, object], None] | None = None,
+                       baseline: bool = False) -> dict:
+    """Detect every item; image AUROC, pixel AUROC, AUPRO, F1 at the calibrated threshold,
+    overall and per defect type (each type against the good images). ``baseline``: the
+    no-pose baseline instead (each query against its most similar training image)."""
+    scores, labels, maps, masks, types, secs = [], [], [], [], [], []
+    for k, it in enumerate(items):
+        t0 = time.perf_counter()
+        if baseline:
+            score, amap = detector.detect_without_pose(it.image)
+            verdict = ""
+        else:
+            res = detector.detect(it.image)
+            score, amap, verdict = res.score, res.anomaly_map, f" ({res.label})"
+            if keep:
+                keep(it, res)
+        secs.append(time.perf_counter() - t0)
+        scores.append(score), labels.append(it.label), types.append(it.defect_type)
+        maps.append(amap.numpy()), masks.append(it.mask[0].numpy())
+        if log:
+            log(f"{k + 1}/{len(items)} {it.name}: score {score:.4g}{verdict}, {secs[-1]:.2f} s")
+    thr = detector.effective_thresholds()[0] if detector.calibrated and not baseline else None
+
+    def block(idx: list[int]) -> dict:
+        s = [scores[i] for i in idx]
+        lab = [labels[i] for i in idx]
+        out = {"images": len(idx), "image_auroc": image_auroc(s, lab),
+               "pixel_auroc": pixel_auroc([maps[i] for i in idx], [masks[i] for i in idx]),
+               "aupro": aupro([maps[i] for i in idx], [masks[i] for i in idx])}
+        if thr is not None:
+            out["image_f1_at_threshold"] = f1_at_threshold(s, lab, thr)
+        return out
+
+    good = [i for i, t in enumerate(types) if labels[i] == 0]
+    result = block(list(range(len(items))))
+    result["seconds_per_image_median"] = _median(secs)
+    result["per_type"] = {t: block(good + [i for i, tt in enumerate(types) if tt == t])
+                          for t in sorted({t for i, t in enumerate(types) if labels[i] == 1})}
+    return result

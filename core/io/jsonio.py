@@ -1,0 +1,47 @@
+"""Durable JSON files: the one atomic writer (temp file, fsync, rename) every layer uses."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+
+def write_json_atomic(path: str | Path, obj, create_parent: bool = True) -> None:
+    """Write ``obj`` as JSON to ``path`` so that a crash leaves the old file or the new one
+    (``FileNotFoundError`` when the folder is missing and ``create_parent`` is off)."""
+    path = Path(path)
+    if create_parent:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def json_number(value, digits: int | None = None) -> float | None:
+    """``value`` as a finite float (rounded to ``digits``), else ``None``: JSON has no NaN
+    or infinity."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        return None
+    if not math.isfinite(f):
+        return None
+    return round(f, digits) if digits is not None else f

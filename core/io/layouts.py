@@ -1,0 +1,170 @@
+"""Readers for the two benchmark layouts: MAD-Sim and NeRF-synthetic.
+
+MAD-Sim (one folder per object class)::
+
+    <class>/transforms.json                  NeRF format: camera_angle_x, frames[file_path,
+                                             transform_matrix]; cameras of train/good
+    <class>/train/good/*.png                 defect-free training views
+    <class>/test/<type>/*.png                <type> = good, Burrs, Missing, Stains (any name)
+    <class>/ground_truth/<type>/<n>_mask.png masks of the defective test images
+    <class>/test_poses.json                  optional: true test poses (written by core.synth)
+
+NeRF-synthetic (one folder per scene)::
+
+    <scene>/transforms_{train,val,test}.json  file_path like "./train/r_0" (no extension)
+
+Images are paired with their poses by ``file_path``, never by sort order. A ``file_path``
+is resolved relative to the JSON's folder, with or without a leading ``./`` and with or
+without an image extension. RGBA images are composited onto white. Everything is resized on
+load to the requested ``size`` (an int: the width, aspect kept; or ``(width, height)``) with
+``cv2.INTER_AREA`` when shrinking, and each camera is scaled to match
+(:meth:`core.geometry.Camera.scaled`). NeRF/Blender camera-to-world OpenGL matrices become
+OpenCV world-to-camera matrices here, once (:meth:`core.geometry.Camera.from_nerf`).
+
+Problems with the data raise :class:`DatasetError` (a ``ValueError``) naming the file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from .images import (
+    DatasetError,
+    PathLike,
+    Size,
+    list_images,
+    load_rgb,
+    read_mask,
+    resize_array,
+    target_size,
+    to_tensor,
+)
+from .transforms import Frame, frame_camera, frames_by_image, relative_name
+from .views import GOOD, TestItem, View
+
+NERF_SPLITS = ("train", "val", "test")
+
+
+def _read_view(path: Path, fr: Frame, angle: float, size: Size, root: Path) -> View:
+    img = load_rgb(path)
+    h0, w0 = img.shape[:2]
+    w, h = target_size(w0, h0, size)
+    return View(to_tensor(resize_array(img, w, h)), frame_camera(fr, angle, w0, h0, w, h),
+                relative_name(path, root))
+
+
+def detect_layout(path: PathLike) -> str:
+    """``"mad"`` for a MAD-Sim class folder, ``"nerf"`` for a NeRF-synthetic scene folder."""
+    root = Path(path)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: not a directory")
+    if (root / "train" / "good").is_dir() and (root / "transforms.json").is_file():
+        return "mad"
+    if any((root / f"transforms_{s}.json").is_file() for s in NERF_SPLITS):
+        return "nerf"
+    if (root / "train" / "good").is_dir():
+        return "mad"  # loading will report the missing transforms.json
+    raise DatasetError(f"{root}: neither a MAD-Sim class folder (train/good/ + "
+                       f"transforms.json) nor a NeRF-synthetic scene (transforms_train.json)")
+
+
+def load_mad_train(path: PathLike, size: Size = None) -> list[View]:
+    """The views in ``<class>/train/good``, each with its pose from ``transforms.json``."""
+    root = Path(path)
+    tj = root / "transforms.json"
+    good = root / "train" / "good"
+    if not good.is_dir():
+        raise DatasetError(f"{good}: training folder not found")
+    if not tj.is_file():
+        raise DatasetError(f"{tj}: not found (MAD-Sim keeps the training poses there)")
+    angle, by_image = frames_by_image(tj)
+    images = list_images(good)
+    if not images:
+        raise DatasetError(f"{good}: no images")
+    views = []
+    for p in images:
+        fr = by_image.get(p.resolve())
+        if fr is None:
+            raise DatasetError(f"{p}: no frame in {tj} has this image (its pose is missing)")
+        views.append(_read_view(p, fr, angle, size, root))
+    return views
+
+
+def load_nerf_split(path: PathLike, split: str, size: Size = None) -> list[View]:
+    """The frames of ``transforms_<split>.json`` in file order, with their images."""
+    root = Path(path)
+    tj = root / f"transforms_{split}.json"
+    angle, by_image = frames_by_image(tj)
+    if not by_image:
+        raise DatasetError(f"{tj}: no frames")
+    frames = sorted(by_image.items(), key=lambda kv: kv[1].index)
+    return [_read_view(p, fr, angle, size, root) for p, fr in frames]
+
+
+def load_train_views(path: PathLike, size: Size = None) -> list[View]:
+    """Posed defect-free training views of either layout (MAD train/good, NeRF train)."""
+    if detect_layout(path) == "mad":
+        return load_mad_train(path, size)
+    return load_nerf_split(path, "train", size)
+
+
+def _mask_path(root: Path, defect_type: str, image: Path) -> Path:
+    gt = root / "ground_truth" / defect_type
+    for name in (f"{image.stem}_mask{image.suffix}", f"{image.stem}_mask.png",
+                 f"{image.stem}{image.suffix}", f"{image.stem}.png"):
+        if (gt / name).is_file():
+            return gt / name
+    return gt / f"{image.stem}_mask.png"
+
+
+def load_mad_test(path: PathLike, size: Size = None) -> list[TestItem]:
+    """Every image under ``<class>/test/<type>/``: label 0 for ``good`` and 1 for any other
+    folder, with its mask from ``ground_truth/<type>/<n>_mask.png`` (all False for good).
+    ``camera`` comes from ``test_poses.json`` when that file exists (else ``None``)."""
+    root = Path(path)
+    test = root / "test"
+    if not test.is_dir():
+        raise DatasetError(f"{test}: test folder not found")
+    poses: dict = {}
+    angle = 0.0
+    if (root / "test_poses.json").is_file():
+        angle, poses = frames_by_image(root / "test_poses.json")
+    types = sorted((d for d in test.iterdir() if d.is_dir() and not d.name.startswith(".")),
+                   key=lambda d: (d.name.lower() != GOOD, d.name))
+    items = []
+    for folder in types:
+        label = 0 if folder.name.lower() == GOOD else 1
+        for p in list_images(folder):
+            img = load_rgb(p)
+            h0, w0 = img.shape[:2]
+            w, h = target_size(w0, h0, size)
+            if label:
+                mp = _mask_path(root, folder.name, p)
+                if not mp.is_file():
+                    raise DatasetError(f"{p}: defective test image without a mask "
+                                       f"(expected {mp})")
+                mask = read_mask(mp, (h0, w0), (w, h))
+            else:
+                mask = torch.zeros(1, h, w, dtype=torch.bool)
+            fr = poses.get(p.resolve())
+            cam = frame_camera(fr, angle, w0, h0, w, h) if fr is not None else None
+            items.append(TestItem(to_tensor(resize_array(img, w, h)), label, folder.name, mask,
+                                  relative_name(p, root), cam))
+    if not items:
+        raise DatasetError(f"{test}: no test images")
+    return items
+
+
+def load_nerf_test(path: PathLike, size: Size = None, split: str = "test") -> list[TestItem]:
+    """A NeRF split as defect-free test items with their true cameras (pose benchmarks)."""
+    return [TestItem(v.image, 0, GOOD, torch.zeros(1, *v.image.shape[1:], dtype=torch.bool),
+                     v.name, v.camera) for v in load_nerf_split(path, split, size)]
+
+
+def load_test_items(path: PathLike, size: Size = None) -> list[TestItem]:
+    """Test items of either layout (MAD test/, or the NeRF test split)."""
+    if detect_layout(path) == "mad":
+        return load_mad_test(path, size)
+    return load_nerf_test(path, size)

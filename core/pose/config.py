@@ -1,0 +1,57 @@
+"""Settings of the fine pose refinement (:func:`core.pose.refine`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    method: str = "lm"  # "lm" | "paper"
+    # paper (Adam)
+    steps: int = 175
+    lr: float = 0.01
+    lr_decay: float = 0.8
+    lr_decay_every: int = 100
+    # lm
+    # longer image side per level, coarse to fine (the last two: the working size, the
+    # second without blur); sides above the query's own are clamped to it and merged
+    levels: tuple[int, ...] = (32, 64, 128, 128)
+    iterations: tuple[int, ...] = (12, 8, 10, 4)  # most LM iterations per level
+    # with several starting poses: iterations of each at the first level (instead of
+    # iterations[0]), and how many of the lowest then run the second level
+    screen_iterations: int = 3
+    finalists: int = 2
+    # from this level on (index into the levels left after clamping to the query's size),
+    # blobs where render and query differ by more than outlier_threshold and that are at
+    # least outlier_width (odd) px across are left out of the residual
+    # (:meth:`_Level.mask_outliers`); None: never
+    outlier_from_level: int | None = 2
+    outlier_threshold: float = 0.2
+    outlier_width: int = 3
+    fd_step: float = 1e-3  # finite-difference step (radians / scene units)
+    damping: float = 1e-3
+    tolerance: float = 1e-5  # stop a level when the step is below this
+    max_trials: int = 4  # damping increases per LM iteration before giving up
+    max_renders: int = 320  # budget per query: bounds the latency of hard queries
+    # per level: "flow" (image gradient x depth from the same render, no extra render) or
+    # "fd" (finite differences, 6 more renders per iteration, the exact linearisation)
+    jacobians: tuple[str, ...] = ("flow", "flow", "fd", "fd")
+    min_decrease: float = 1e-4  # stop a level when the cost falls by less than this share
+    blur_sigma: tuple[float, ...] = (1.0, 0.8, 0.5, 0.0)  # pixels, per level
+
+    def __post_init__(self) -> None:
+        if self.method not in ("lm", "paper"):
+            raise ValueError(f"unknown refinement method {self.method!r}: 'lm' or 'paper'")
+        if self.finalists < 1:
+            raise ValueError(f"finalists must be at least 1, got {self.finalists}")
+        if self.outlier_width < 1 or self.outlier_width % 2 == 0 or not self.outlier_threshold > 0:
+            raise ValueError("outlier_width must be odd and positive and outlier_threshold "
+                             f"positive, got {self.outlier_width} and {self.outlier_threshold}")
+        if not (len(self.levels) == len(self.iterations) == len(self.blur_sigma)
+                == len(self.jacobians)):
+            raise ValueError("levels, iterations, blur_sigma and jacobians need one entry per "
+                             "level")
+        bad = set(self.jacobians) - {"flow", "fd"}
+        if bad:
+            raise ValueError(f"unknown Jacobian {sorted(bad)}: 'flow' or 'fd'")

@@ -1,0 +1,282 @@
+"""Levenberg-Marquardt refinement, coarse to fine (:class:`RefineConfig` ``method="lm"``;
+the algorithm is described in :mod:`core.pose.refine`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from kornia.filters import gaussian_blur2d, spatial_gradient
+from kornia.morphology import dilation, opening
+from torch import Tensor
+
+from ..geometry.camera import Camera
+from ..geometry.se3 import se3_exp
+from ..io.images import resize_image
+from ..splat.cloud import GaussianCloud
+from ..splat.loss import photometric_loss
+from ..splat.raster import RenderOutput, render
+from .config import RefineConfig
+from .results import PoseDiagnostics, PoseResult
+
+
+@dataclass
+class LMState:
+    """What one candidate's LM carries from level to level."""
+
+    damping: float  # the current lambda
+    renders_before: int = 0  # renders spent on the query before this level (the budget)
+
+
+def cloud_at_scale(cloud: GaussianCloud, s: float) -> GaussianCloud:
+    """``cloud`` to be rendered at ``s`` (<= 1) times the resolution it was trained at, with
+    the low-pass that makes the render look like the full-size render shrunk the way the
+    query is (:func:`resize_image`, a triangle filter of variance ~1/6 output px^2): in
+    output pixels the trained low-pass scales by ``s^2`` and the filter adds
+    ``(1 - s^2) / 6``. At ``s = 1`` the cloud is unchanged."""
+    if s >= 1:
+        return cloud
+    return replace(cloud, low_pass=cloud.low_pass * s * s + (1 - s * s) / 6)
+
+
+def level_camera(camera: Camera, side: int) -> Camera:
+    s = side / max(camera.width, camera.height)
+    return camera.scaled(max(1, round(camera.width * s)), max(1, round(camera.height * s)))
+
+
+class Level:
+    """One resolution level: the camera at that size, the blurred query and the per-pixel
+    weights of the residual (1, or 0 where :meth:`mask_outliers` found a defect-like
+    blob)."""
+
+    def __init__(self, cloud, camera: Camera, query: Tensor, side: int, sigma: float, background):
+        self.background, self.sigma = background, sigma
+        self.camera = level_camera(camera, side)
+        self.cloud = cloud_at_scale(cloud, self.camera.width / camera.width)
+        q = resize_image(query, self.camera.width, self.camera.height)
+        self.target = self._blur(q).reshape(-1)
+        self.weight: Tensor | None = None  # [P] or None (all ones)
+        self.renders = 0
+
+    def _blur(self, img: Tensor) -> Tensor:
+        if self.sigma <= 0:
+            return img
+        k = 2 * int(3 * self.sigma) + 1
+        return gaussian_blur2d(img[None], (k, k), (self.sigma, self.sigma))[0]
+
+    def evaluate(self, viewmat: Tensor) -> tuple[Tensor, RenderOutput]:
+        """Weighted residual ``[P]`` (blurred render minus blurred query) of one render at
+        ``viewmat``, and that render."""
+        self.renders += 1
+        out = render(self.cloud, self.camera, self.background, viewmat=viewmat)
+        r = self._blur(out.image).reshape(-1) - self.target
+        return (r if self.weight is None else r * self.weight), out
+
+    def residual(self, viewmat: Tensor) -> Tensor:
+        return self.evaluate(viewmat)[0]
+
+    def mask_outliers(self, r: Tensor, threshold: float, width: int) -> float:
+        """Give zero weight to blobs where render and query disagree (a defect: a missing
+        brick, a burr, a stain), so that they do not pull the pose; ``r`` is an unweighted
+        residual from :meth:`evaluate`.
+
+        A pixel disagrees when its largest channel difference exceeds ``threshold``; a
+        morphological opening with a ``width`` square keeps only the regions at least
+        ``width`` px across (misaligned or soft edges give thinner lines), and the blobs
+        are dilated by ``width`` px. Returns the share of pixels masked."""
+        h, w = self.camera.height, self.camera.width
+        bad = (r.view(3, h, w).abs().amax(0) > threshold).to(r.dtype)[None, None]
+        square = torch.ones(width, width, dtype=r.dtype, device=r.device)
+        grown = torch.ones(2 * width + 1, 2 * width + 1, dtype=r.dtype, device=r.device)
+        blobs = dilation(opening(bad, square), grown)[0, 0] > 0
+        self.weight = None
+        if not blobs.any():
+            return 0.0
+        self.weight = (~blobs).to(r.dtype).reshape(1, -1).expand(3, -1).reshape(-1)
+        return float(blobs.float().mean())
+
+    def flow_jacobian(self, out: RenderOutput, base: Tensor) -> Tensor:
+        """Flow Jacobian ``[P, 6]`` of the (weighted) residual at the render ``out`` (from
+        :meth:`evaluate`), without another render.
+
+        The perturbation is ``viewmat = base @ exp(delta) @ T`` (``base`` the starting
+        world-to-camera). Each pixel's surface point ``X`` (back-projected with the render's
+        expected depth) moves by ``d X_world = omega x X + v``; its image point moves by
+        ``d u = (d u / d X_cam) R_base d X_world``, and the blurred render changes by
+        ``-grad(I) . d u`` (brightness constancy). Pixels with no surface nearby (blurred
+        alpha below 1 %) get zero rows.
+        """
+        img = self._blur(out.image)
+        ad = self._blur(torch.cat([out.alpha, out.depth]))
+        alpha, z = ad[0], ad[1] / ad[0].clamp_min(1e-6)
+        valid = alpha > 0.01
+        z = torch.where(valid, z, torch.ones_like(z))
+        cam = self.camera
+        h, w = z.shape
+        u = (torch.arange(w, device=z.device, dtype=z.dtype) + 0.5 - cam.cx) / cam.fx
+        v = (torch.arange(h, device=z.device, dtype=z.dtype) + 0.5 - cam.cy) / cam.fy
+        xc = torch.stack([u[None, :].expand(h, w) * z, v[:, None].expand(h, w) * z, z])
+        rot = base[:3, :3].to(z.dtype)
+        xw = torch.einsum("ji,jhw->ihw", rot, xc - base[:3, 3, None, None].to(z.dtype))
+        # d X_world / d delta: omega part -[X]x, v part identity -> d X_cam = R (.)
+        zero, one = torch.zeros_like(z), torch.ones_like(z)
+        x0, x1, x2 = xw
+        dxw = torch.stack([  # [3 (xyz), 6 (omega, v), H, W]
+            torch.stack([zero, x2, -x1, one, zero, zero]),
+            torch.stack([-x2, zero, x0, zero, one, zero]),
+            torch.stack([x1, -x0, zero, zero, zero, one]),
+        ])
+        dxc = torch.einsum("ij,jkhw->ikhw", rot, dxw)
+        inv_z = 1.0 / z
+        xn, yn = xc[0] * inv_z, xc[1] * inv_z
+        du = cam.fx * inv_z * (dxc[0] - xn * dxc[2])  # [6, H, W]
+        dv = cam.fy * inv_z * (dxc[1] - yn * dxc[2])
+        grad = spatial_gradient(img[None], mode="diff")[0]  # [3, 2, H, W]: d/du, d/dv
+        jac = -(grad[:, 0, None] * du[None] + grad[:, 1, None] * dv[None])  # [3, 6, H, W]
+        jac = (jac * valid).permute(0, 2, 3, 1).reshape(-1, 6)
+        return jac if self.weight is None else jac * self.weight[:, None]
+
+
+@torch.no_grad()
+def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, max_iter: int,
+                   state: LMState, jacobian: str, mask_outliers: bool = False
+                   ) -> tuple[Tensor, float, bool, float]:
+    """Up to ``max_iter`` LM steps from ``T``; returns (T, cost, converged, share of the
+    pixels masked). ``mask_outliers``: first mask the defect-like blobs of the residual at
+    ``T`` (:meth:`Level.mask_outliers`, from the same render).
+
+    ``jacobian="flow"`` linearises at each accepted pose (no extra renders) and falls back to
+    finite differences for one iteration when its step finds no descent (measured: it
+    otherwise stopped 3-5 deg off on two generated queries); ``"fd"`` takes one-sided
+    finite differences around each accepted pose (6 renders)."""
+    flow = jacobian == "flow"
+    lam = state.damping
+    r, out = level.evaluate(w2c @ T)
+    masked = 0.0
+    if mask_outliers:
+        masked = level.mask_outliers(r, config.outlier_threshold, config.outlier_width)
+        if level.weight is not None:
+            r = r * level.weight
+    J = level.flow_jacobian(out, w2c) if flow else None
+    cost = float(r.pow(2).mean())
+    eye6 = torch.eye(6, dtype=torch.float64, device=r.device)
+    h = config.fd_step
+    converged = False
+    exact = not flow  # whether J is the finite-difference one
+    for _ in range(max_iter):
+        extra = 6 if J is None else 0  # renders for a finite-difference Jacobian
+        if state.renders_before + level.renders + extra + config.max_trials > config.max_renders:
+            break  # out of budget: keep the best pose so far
+        if J is None:
+            J = torch.stack([(level.residual(w2c @ se3_exp(h * eye6[k].to(T.dtype)) @ T) - r) / h
+                             for k in range(6)], 1)  # [P, 6]
+        Jd = J.double()
+        JtJ = Jd.T @ Jd
+        Jtr = Jd.T @ r.double()
+        improved = False
+        for _ in range(config.max_trials):  # raise the damping until a step lowers the cost
+            A = JtJ + lam * torch.diag(JtJ.diagonal().clamp_min(1e-12))
+            delta = -torch.linalg.solve(A, Jtr)
+            T_new = se3_exp(delta.to(T.dtype)) @ T
+            r_new, out_new = level.evaluate(w2c @ T_new)
+            cost_new = float(r_new.pow(2).mean())
+            if cost_new < cost:
+                improved = True
+                lam = max(lam / 3, 1e-7)
+                rel = (cost - cost_new) / max(cost, 1e-12)
+                T, r, cost = T_new, r_new, cost_new
+                J = level.flow_jacobian(out_new, w2c) if flow else None
+                exact = not flow
+                break
+            lam *= 4
+        if not improved and not exact:
+            # the flow Jacobian found no descent: retry with the exact one before stopping
+            J, exact, lam = None, True, state.damping
+            continue
+        if not improved or float(delta.norm()) < config.tolerance or rel < config.min_decrease:
+            converged = True
+            break
+    state.damping = lam
+    return T, cost, converged, masked
+
+
+def levels_for(config: RefineConfig, side: int) -> list[tuple[int, int, float, str]]:
+    """(side, iterations, blur, Jacobian) per level; the first level at or above the
+    query's own size is clamped to it and the larger ones after it are merged into it (the
+    query is never upsampled)."""
+    levels: list[tuple[int, int, float, str]] = []
+    clamped = False
+    for lv, it, sg, jac in zip(config.levels, config.iterations, config.blur_sigma,
+                               config.jacobians):
+        if lv > side and clamped:
+            levels[-1] = (side, levels[-1][1] + it, sg, jac)
+            continue
+        clamped = lv >= side
+        levels.append((min(lv, side), it, sg, jac))
+    return levels
+
+
+@dataclass
+class _Candidate:
+    """A starting pose being refined: its index, camera, transform so far and LM state."""
+
+    index: int
+    camera: Camera
+    T: Tensor  # [4, 4], the refined world_to_cam is camera.world_to_cam @ T
+    state: LMState
+    cost: float = float("inf")
+    converged: bool = False
+
+
+def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, background) -> PoseResult:
+    starts = [c.to(cloud.device) for c in starts]
+    levels = levels_for(config, max(starts[0].width, starts[0].height))
+    renders = 0
+
+    masked: list[float] = []  # share of pixels masked, per level run
+
+    def advance(c: _Candidate, level_index: int, iters: int) -> None:
+        """Up to ``iters`` LM iterations of ``c`` at ``levels[level_index]``."""
+        nonlocal renders
+        if iters <= 0:
+            return
+        side, _, sigma, jac = levels[level_index]
+        level = Level(cloud, c.camera, query, side, sigma, background)
+        mask = (config.outlier_from_level is not None
+                and level_index >= config.outlier_from_level)
+        c.state.renders_before = renders
+        c.T, c.cost, c.converged, share = lm_iterations(
+            level, c.camera.world_to_cam, c.T, config, iters, c.state, jac, mask)
+        masked.append(share)
+        renders += level.renders
+
+    # screen every hypothesis briefly at the coarsest level
+    candidates = [_Candidate(i, cam, torch.eye(4, device=cloud.device,
+                                               dtype=cam.world_to_cam.dtype),
+                             LMState(config.damping))
+                  for i, cam in enumerate(starts)]
+    several = len(candidates) > 1
+    for c in candidates:
+        advance(c, 0, config.screen_iterations if several else levels[0][1])
+    screen_costs = [c.cost for c in candidates]
+    candidates.sort(key=lambda c: c.cost)
+    next_level = 1
+    if several and len(levels) == 1:  # no second level to compare at: finish this one
+        advance(candidates[0], 0, levels[0][1] - config.screen_iterations)
+    elif several:  # the finalists run the second level; the best of them goes on
+        candidates = candidates[:config.finalists]
+        for c in candidates:
+            advance(c, 1, levels[1][1])
+        candidates.sort(key=lambda c: c.cost)
+        next_level = 2
+    best = candidates[0]
+    for li in range(next_level, len(levels)):
+        advance(best, li, levels[li][1])
+    cam, T, converged = best.camera, best.T, best.converged
+    final = cam.world_to_cam @ T
+    with torch.no_grad():
+        img = render(cloud, cam, background, viewmat=final).image
+        loss = photometric_loss(img, query)
+    return PoseResult(final, float(loss), renders + 1, converged, hypothesis=best.index,
+                      diagnostics=PoseDiagnostics(screen_costs=screen_costs,
+                                                  masked_share=max(masked, default=0.0)))

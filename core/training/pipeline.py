@@ -1,0 +1,61 @@
+"""From posed defect-free views to a complete product model: the stages that run at
+training time, in order. The service's training jobs and ``splatpose train`` call this."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from datetime import datetime, timezone
+
+import torch
+
+from ..anomaly.calibrate import calibrate
+from ..anomaly.detect import Detector
+from ..io.model_dir import ProductModel, software_versions
+from ..io.views import View
+from .config import TrainConfig
+from .train import TrainingCancelled, TrainProgress, train_cloud
+
+
+def build_model(views: list[View], config: TrainConfig | None = None, *,
+                progress: Callable[[TrainProgress], None] | None = None,
+                should_stop: Callable[[], bool] | None = None,
+                device: str | torch.device = "cpu", calibrate_model: bool = True) -> ProductModel:
+    """Train the cloud, index the training views for coarse search, and calibrate the
+    thresholds on the held-out views (``calibrate_model=False`` skips the last two)."""
+    config = config or TrainConfig.cpu()
+    start = time.perf_counter()
+    result = train_cloud(views, config, progress=progress, should_stop=should_stop, device=device)
+    cloud = result.cloud.to("cpu")
+    meta = {
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "config": config.to_dict(),
+        "versions": software_versions(),
+        "training": {
+            "gaussians": len(cloud),
+            "iterations": result.iterations,
+            "seconds": round(result.seconds, 2),
+            "holdout_views": len(result.holdout_views),
+            "train_views": len(result.train_views),
+            "initial_psnr": result.initial_psnr,
+            "holdout_psnr": result.holdout_psnr,
+            "holdout_ssim": result.holdout_ssim,
+            "densify_added": result.added,
+            "densify_pruned": result.pruned,
+            "history": result.history,
+        },
+    }
+    model = ProductModel(cloud, result.train_views, result.holdout_views, meta)
+    if calibrate_model:
+        detector = Detector(model, device=device)  # computes the retrieval descriptors
+        if should_stop is not None and should_stop():
+            raise TrainingCancelled("cancelled before calibration")
+        held = result.holdout_views or result.train_views
+        if progress is not None:
+            progress(TrainProgress(result.iterations, result.iterations, float("nan"),
+                                   result.holdout_psnr, len(cloud), result.seconds, 0.0,
+                                   stage="calibrate"))
+        cal = calibrate(detector, held)
+        cal["calibrated_on"] = "holdout" if result.holdout_views else "train (no views held out)"
+    meta["build_seconds"] = round(time.perf_counter() - start, 2)
+    return model

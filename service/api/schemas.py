@@ -1,0 +1,184 @@
+"""The service's documents: what the API answers and the JSON bodies it accepts."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+JobStatus = Literal["pending", "running", "succeeded", "failed", "cancelled"]
+PRODUCT_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+
+
+class Problem(BaseModel):
+    """An error, as RFC 9457 problem details (``application/problem+json``)."""
+
+    type: str = Field(description="URI naming the kind of problem "
+                                  "(`urn:splatpose:problem:<kind>` or `about:blank`)",
+                      examples=["urn:splatpose:problem:model-not-found"])
+    title: str = Field(description="short summary of the kind of problem")
+    status: int = Field(description="the HTTP status code")
+    detail: str = Field(description="what went wrong with this request, readable by a person")
+    instance: Optional[str] = Field(None, description="the request path")
+    request_id: Optional[str] = Field(None, description="the request's X-Request-ID")
+    errors: Optional[list[dict]] = Field(None, description="per-field validation errors")
+
+
+class TrainingOptions(BaseModel):
+    """Training settings sent as multipart fields beside the data."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    product: Optional[str] = Field(None, pattern=PRODUCT_PATTERN,
+                                   description="product name; default: the archive's "
+                                               "folder name, else `product`")
+    preset: Literal["cpu", "paper"] = Field("cpu", description="training preset")
+    size: Optional[int] = Field(None, ge=16, le=4096,
+                                description="working resolution (image width, pixels)")
+    iterations: Optional[int] = Field(None, ge=1, le=1_000_000)
+    max_gaussians: Optional[int] = Field(None, ge=16, le=10_000_000)
+    seed: Optional[int] = Field(None, ge=0, le=2**31 - 1)
+
+
+class JobConfig(BaseModel):
+    preset: str
+    size: int
+    iterations: int
+    max_gaussians: int
+    seed: int
+
+
+class Job(BaseModel):
+    """A training job: one product model being built from an upload."""
+
+    id: str
+    product: str
+    model_id: str = Field(description="id the model gets when the job succeeds")
+    version: int = Field(description="version the model gets (per product, from 1)")
+    status: JobStatus
+    progress: float = Field(ge=0.0, le=1.0, description="fraction of the work done (training "
+                                                         "iterations up to 0.9, calibration "
+                                                         "and saving the rest)")
+    stage: str = Field(description="queued, starting, loading, training, calibrating, saving, "
+                                   "done; cancelling, cancelled, failed")
+    iteration: int = 0
+    iterations: int = 0
+    holdout_psnr: Optional[float] = Field(None, description="latest held-out PSNR (dB)")
+    gaussians: Optional[int] = None
+    elapsed_s: Optional[float] = None
+    eta_s: Optional[float] = Field(None, description="estimated seconds to completion")
+    error: Optional[str] = None
+    cancel_requested: bool = False
+    views: int = Field(description="posed views in the upload")
+    source: Literal["images", "archive"]
+    config: JobConfig
+    created: str
+    started: Optional[str] = None
+    finished: Optional[str] = None
+
+
+class JobList(BaseModel):
+    jobs: list[Job]
+
+
+class Thresholds(BaseModel):
+    image_threshold: Optional[float] = Field(None, description="raw score above which an "
+                                                               "image is anomalous (in force, "
+                                                               "after sensitivity)")
+    pixel_threshold: Optional[float] = Field(None, description="anomaly-map value above "
+                                                               "which a pixel is in the mask "
+                                                               "(in force)")
+    sensitivity: Optional[float] = Field(None, description="0..1; 0.5 keeps the thresholds, "
+                                                           "higher lowers them")
+    calibrated_image_threshold: Optional[float] = Field(
+        None, description="the image threshold calibration chose at training time")
+    calibrated_pixel_threshold: Optional[float] = None
+    overridden: bool = Field(False, description="true when PATCH changed the calibration")
+
+
+class Model(BaseModel):
+    """A product model in the store."""
+
+    id: str
+    product: str
+    version: int
+    created: Optional[str] = None
+    status: Literal["ready", "error"] = Field(description="ready: usable for detection")
+    loaded: bool = Field(description="its detector is in memory")
+    error: Optional[str] = None
+    gaussians: Optional[int] = None
+    training_psnr: Optional[float] = Field(None, description="held-out PSNR after training (dB)")
+    training_ssim: Optional[float] = None
+    training_seconds: Optional[float] = None
+    iterations: Optional[int] = None
+    views: Optional[int] = Field(None, description="training + held-out views")
+    size: Optional[int] = Field(None, description="working resolution (width, pixels)")
+    thresholds: Thresholds
+    job_id: Optional[str] = None
+
+
+class ModelList(BaseModel):
+    models: list[Model]
+
+
+class ModelPatch(BaseModel):
+    """Change how a model decides, without retraining. A field set to ``null`` goes back to
+    the calibrated value; a field left out is unchanged."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    image_threshold: Optional[float] = None
+    pixel_threshold: Optional[float] = None
+    sensitivity: Optional[float] = Field(None, ge=0.0, le=1.0)
+
+    @field_validator("image_threshold", "pixel_threshold", "sensitivity")
+    @classmethod
+    def _finite(cls, v):
+        if v is not None and not math.isfinite(v):
+            raise ValueError("must be a finite number")
+        return v
+
+
+class Pose(BaseModel):
+    """The estimated camera pose of the query image (world frame of the model)."""
+
+    cam_to_world: list[list[float]] = Field(description="4x4 camera-to-world, OpenCV axes "
+                                                        "(x right, y down, z forward)")
+    quaternion_wxyz: list[float] = Field(description="rotation of cam_to_world, wxyz")
+    translation: list[float] = Field(description="camera centre in world coordinates")
+
+
+class Detection(BaseModel):
+    """The answer for one inspected image."""
+
+    model_id: str
+    product: str
+    version: int
+    score: float = Field(description="raw image anomaly score")
+    normalized_score: Optional[float] = Field(
+        description="score normalised by the calibration on defect-free views (0..1, the "
+                    "image threshold at 0.5); null for an uncalibrated model")
+    label: Literal["normal", "anomalous", "uncalibrated"]
+    image_threshold: Optional[float] = Field(description="image threshold in force (after "
+                                                         "sensitivity)")
+    pixel_threshold: Optional[float] = Field(description="pixel threshold in force (after "
+                                                         "sensitivity)")
+    width: int = Field(description="input width; the mask and map have this size")
+    height: int
+    pose: Pose
+    anomalous_fraction: float = Field(description="fraction of pixels in the mask")
+    mask_png: Optional[str] = Field(None, description="binary mask, 8-bit grey PNG "
+                                                      "(255 = anomalous), base64")
+    anomaly_map_png: Optional[str] = Field(
+        None, description="anomaly map, 8-bit grey PNG, base64; grey level g stands for "
+                          "g / 255 * anomaly_map_max")
+    anomaly_map_max: float = Field(description="anomaly-map value of grey level 255")
+    timings: dict[str, float] = Field(description="seconds per stage: decode, coarse, "
+                                                  "refine, score, encode, wait, total")
+    request_id: Optional[str] = None
+
+
+class Health(BaseModel):
+    status: Literal["live", "ready"]
+    models: Optional[int] = None

@@ -1,0 +1,215 @@
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from core.anomaly import Detector
+from core.geometry import Camera
+from core.geometry.se3 import pose_errors, se3_exp
+from core.pose import RefineConfig, refine
+from core.pose.lm import Level
+from core.splat import GaussianCloud, render
+
+
+def blob_scene(n=1500, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pts = torch.randn(n, 3, generator=g) * 0.35
+    pts[:, 0] *= 1.6  # not symmetric: the pose is determined
+    pts[:, 2] += 0.3 * (pts[:, 0] > 0).float()
+    return GaussianCloud.from_points(pts, torch.rand(n, 3, generator=g), 0.05, opacity=0.8)
+
+
+@pytest.mark.parametrize("jacobians", [("flow", "fd"), ("flow", "flow"), ("fd", "fd")])
+def test_lm_refinement_recovers_a_small_perturbation(jacobians):
+    torch.manual_seed(0)
+    cloud = blob_scene()
+    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    truth = se3_exp(torch.tensor([0.04, -0.03, 0.05, 0.08, -0.05, 0.06])) @ start.world_to_cam
+    with torch.no_grad():
+        query = render(cloud, start.with_pose(truth)).image
+    before = pose_errors(start.cam_to_world, torch.linalg.inv(truth))
+    config = RefineConfig(levels=(24, 48), iterations=(10, 6), blur_sigma=(1.0, 0.5),
+                          jacobians=jacobians)
+    res = refine(cloud, [start], query, config)
+    rot, trans = pose_errors(res.cam_to_world, torch.linalg.inv(truth))
+    assert before[0] > 0.05
+    assert rot < 2e-3 and trans < 1e-2, (rot, trans)
+    assert res.renders > 0 and res.loss < 0.01
+
+
+def test_a_failing_flow_jacobian_falls_back_to_finite_differences(monkeypatch):
+    cloud = blob_scene()
+    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 32, 32)
+    truth = se3_exp(torch.tensor([0.03, -0.02, 0.03, 0.05, -0.03, 0.04])) @ start.world_to_cam
+    with torch.no_grad():
+        query = render(cloud, start.with_pose(truth)).image
+    flow_jacobian = Level.flow_jacobian
+
+    def uphill(self, out, base):  # a flow Jacobian whose steps never descend
+        return -flow_jacobian(self, out, base)
+
+    monkeypatch.setattr(Level, "flow_jacobian", uphill)
+    config = RefineConfig(levels=(32,), iterations=(12,), blur_sigma=(1.0,), jacobians=("flow",))
+    res = refine(cloud, [start], query, config)
+    rot, trans = pose_errors(res.cam_to_world, torch.linalg.inv(truth))
+    assert rot < 5e-3 and trans < 2e-2, (rot, trans)
+
+
+def test_lm_picks_the_better_hypothesis():
+    cloud = blob_scene(seed=1)
+    good = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 32, 32)
+    bad = Camera.look_at([4, 0, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 32, 32)
+    with torch.no_grad():
+        query = render(cloud, good).image
+    res = refine(cloud, [bad, good], query, RefineConfig(levels=(16, 32), iterations=(6, 3),
+                                                         blur_sigma=(1.0, 0.5),
+                                                         jacobians=("flow", "fd")))
+    assert res.hypothesis == 1
+
+
+def test_flow_jacobian_agrees_with_finite_differences():
+    cloud = blob_scene(seed=3)
+    cam = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    with torch.no_grad():
+        query = render(cloud, cam).image
+        level = Level(cloud, cam, query, 48, 1.0, torch.ones(3))
+        w2c = level.camera.world_to_cam
+        T = se3_exp(torch.tensor([0.01, -0.02, 0.01, 0.02, 0.01, -0.03]))
+        r, out = level.evaluate(w2c @ T)
+        J = level.flow_jacobian(out, w2c)
+        h = 1e-3
+        for k in range(6):
+            step = torch.zeros(6)
+            step[k] = h
+            fd = (level.residual(w2c @ se3_exp(step) @ T) - r) / h
+            cos = torch.nn.functional.cosine_similarity(J[:, k], fd, 0)
+            assert cos > 0.8, (k, float(cos))
+            assert 0.5 < float(J[:, k].norm() / fd.norm()) < 1.5
+
+
+def test_refine_config_checks_its_levels():
+    with pytest.raises(ValueError, match="one entry per level"):
+        RefineConfig(levels=(16, 32), iterations=(6, 3), blur_sigma=(1.0, 0.5))
+    with pytest.raises(ValueError, match="unknown Jacobian"):
+        RefineConfig(levels=(16,), iterations=(6,), blur_sigma=(1.0,), jacobians=("ad",))
+    with pytest.raises(ValueError, match="finalists"):
+        RefineConfig(finalists=0)
+    with pytest.raises(ValueError, match="outlier_width"):
+        RefineConfig(outlier_width=4)
+
+
+def test_paper_refinement_reduces_the_loss():
+    cloud = blob_scene(seed=2)
+    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 32, 32)
+    truth = se3_exp(torch.tensor([0.02, 0.0, -0.02, 0.03, 0.0, 0.0])) @ start.world_to_cam
+    with torch.no_grad():
+        query = render(cloud, start.with_pose(truth)).image
+    res = refine(cloud, [start], query, RefineConfig(method="paper", steps=60))
+    before = pose_errors(start.cam_to_world, torch.linalg.inv(truth))[0]
+    after = pose_errors(res.cam_to_world, torch.linalg.inv(truth))[0]
+    assert res.renders == 61 and after < 0.5 * before
+
+
+def test_coarse_search_finds_the_training_view(tiny_model):
+    det = Detector.load(tiny_model)
+    for k in (0, 7, 20):
+        view = det.model.train_views[k]
+        hyps = det.coarse.search(view.image)
+        assert hyps[0].view_index == k
+        rot, trans = pose_errors(hyps[0].camera.cam_to_world, view.camera.cam_to_world)
+        assert rot < 0.02 and trans < 0.05
+
+
+def test_detector_pose_on_a_held_out_view(tiny_model):
+    det = Detector.load(tiny_model)
+    view = det.model.holdout_views[1]
+    pose, timings = det.estimate_pose(view.image)
+    rot, trans = pose_errors(pose.cam_to_world, view.camera.cam_to_world)
+    assert rot < 0.05 and trans < 0.15, (rot, trans)
+    assert set(timings) == {"coarse", "refine"}
+
+
+def test_levels_are_clamped_to_the_query_size():
+    from core.pose.lm import levels_for
+
+    config = RefineConfig()
+    assert [lv[0] for lv in levels_for(config, 128)] == [32, 64, 128, 128]
+    small = levels_for(config, 48)
+    assert [lv[0] for lv in small] == [32, 48]
+    assert sum(lv[1] for lv in small) == sum(config.iterations)
+    assert small[-1][3] == "fd"  # the finest level's Jacobian and blur are kept
+
+
+def test_finalists_are_chosen_at_the_second_level(monkeypatch):
+    """Screening ranks the starts at the first level; the ``finalists`` lowest run the
+    second level, and the lowest there goes on, even if it screened worse."""
+    import core.pose.lm as refine_module
+
+    # cost per (level side, start index): start 2 screens best but is wrong at 32 px
+    costs = {16: [0.3, 0.2, 0.1, 0.4], 32: [0.9, 0.5, 0.8, 0.0]}
+    calls = []
+
+    def fake(level, w2c, T, config, max_iter, state, jacobian, mask_outliers=False):
+        i = int(w2c[0, 3].item())  # the start's index, planted in its translation
+        calls.append((level.camera.width, i))
+        return T, costs.get(level.camera.width, [0.0] * 4)[i], True, 0.0
+
+    monkeypatch.setattr(refine_module, "lm_iterations", fake)
+    cloud = blob_scene(50)
+    base = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    starts = []
+    for i in range(4):
+        w2c = base.world_to_cam.clone()
+        w2c[0, 3] = float(i)
+        starts.append(base.with_pose(w2c))
+    config = RefineConfig(levels=(16, 32, 48), iterations=(6, 4, 2), blur_sigma=(1, 1, 0),
+                          jacobians=("flow", "flow", "fd"), finalists=2,
+                          outlier_from_level=None)
+    res = refine(cloud, starts, torch.ones(3, 48, 48), config)
+    assert res.diagnostics.screen_costs == [0.3, 0.2, 0.1, 0.4]  # in the starts' order
+    # screening of all four, then the two lowest (2, then 1) at 32 px, then 1 goes on
+    assert calls == [(16, 0), (16, 1), (16, 2), (16, 3), (32, 2), (32, 1), (48, 1)]
+    assert res.hypothesis == 1
+    one = refine(cloud, starts, torch.ones(3, 48, 48), replace(config, finalists=1))
+    assert one.hypothesis == 2  # the screening's choice when there is no second round
+
+
+def test_outlier_mask_keeps_thin_edges_and_drops_blobs():
+    cloud = blob_scene()
+    cam = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    with torch.no_grad():
+        query = render(cloud, cam).image.clone()
+    query[:, 10:16, 20:26] = 0.0  # a 6 px defect
+    query[:, 30, 5:40] = 0.0  # a 1 px line: like an edge off by a pixel
+    level = Level(cloud, cam, query, 48, 0.0, torch.ones(3))
+    share = level.mask_outliers(level.residual(cam.world_to_cam), threshold=0.2, width=3)
+    weight = level.weight.view(3, 48, 48)[0]
+    assert weight[10:16, 20:26].eq(0).all()  # the blob, dilated by 3 px
+    assert weight[7:19, 17:29].eq(0).all() and weight[6, 23] == 1
+    assert weight[30, 5:40].eq(1).all()  # the line stays
+    assert share == pytest.approx(float(weight.eq(0).float().mean()))
+    r, _ = level.evaluate(cam.world_to_cam)
+    assert r.view(3, 48, 48)[:, 10:16, 20:26].abs().max() == 0  # masked out of the residual
+    clean = Level(cloud, cam, render(cloud, cam).image.detach(), 48, 0.0, torch.ones(3))
+    assert clean.mask_outliers(clean.residual(cam.world_to_cam), 0.2, 3) == 0.0
+    assert clean.weight is None
+
+
+def test_masking_a_defect_keeps_the_pose():
+    """A dark blob painted on the query pulls the unmasked optimum away from the truth."""
+    cloud = blob_scene()
+    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    truth = se3_exp(torch.tensor([0.02, -0.01, 0.02, 0.03, -0.02, 0.02])) @ start.world_to_cam
+    with torch.no_grad():
+        query = render(cloud, start.with_pose(truth)).image.clone()
+    query[:, 16:26, 14:24] = torch.tensor([0.05, 0.05, 0.4])[:, None, None]
+    config = RefineConfig(levels=(24, 48, 48), iterations=(8, 8, 4), blur_sigma=(1.0, 0.5, 0.0),
+                          jacobians=("flow", "fd", "fd"), outlier_from_level=1)
+    masked = refine(cloud, [start], query, config)
+    plain = refine(cloud, [start], query, replace(config, outlier_from_level=None))
+    err_masked = pose_errors(masked.cam_to_world, torch.linalg.inv(truth))
+    err_plain = pose_errors(plain.cam_to_world, torch.linalg.inv(truth))
+    assert masked.diagnostics.masked_share > 0.03
+    assert err_masked[0] < 2e-3 and err_masked[1] < 1e-2, err_masked
+    assert err_plain[1] > 2 * err_masked[1], (err_plain, err_masked)

@@ -1,0 +1,529 @@
+"""The inspection service through HTTP (httpx, against the real app and real training on a
+tiny synthetic class: 32 px, 30 iterations)."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import io
+import json
+import shutil
+import tarfile
+import time
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.main import create_app
+from service.openapi import PATH as OPENAPI_PATH
+from service.settings import Settings
+
+TRAIN = {"size": "32", "iterations": "30", "max_gaussians": "1000"}
+
+
+# --- helpers ------------------------------------------------------------------------------
+def settings(root: Path, **kw) -> Settings:
+    base = dict(model_dir=root / "models", job_dir=root / "jobs", preload=False,
+                train_threads=1, cancel_grace_s=20.0)
+    base.update(kw)
+    return Settings(**base)
+
+
+def client(root: Path, **kw) -> TestClient:
+    return TestClient(create_app(settings(root, **kw)))
+
+
+def is_problem(r: httpx.Response, status: int) -> dict:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json"), r.headers
+    assert r.headers.get("x-request-id")
+    body = r.json()
+    assert body["status"] == status and body["detail"] and body["title"], body
+    assert body["request_id"] == r.headers["x-request-id"]
+    return body
+
+
+def image_parts(cls: Path, names: list[str] | None = None) -> list:
+    paths = sorted((cls / "train" / "good").glob("*.png"))
+    return [("images", (p.name, p.read_bytes(), "image/png")) for p in paths
+            if names is None or p.name in names]
+
+
+def transforms_part(meta: dict | bytes) -> tuple:
+    raw = meta if isinstance(meta, bytes) else json.dumps(meta).encode()
+    return ("transforms", ("transforms.json", raw, "application/json"))
+
+
+def upload(c: TestClient, cls: Path, product: str | None = "gear", views: int | None = None,
+           transforms_as_text: bool = False, **extra):
+    """POST /models with the class's training images and poses (the first ``views``)."""
+    data = {**TRAIN, **({"product": product} if product else {}), **extra}
+    meta = json.loads((cls / "transforms.json").read_text())
+    meta["frames"] = meta["frames"][:views]
+    names = [Path(f["file_path"]).name for f in meta["frames"]]
+    files = image_parts(cls, names)
+    if transforms_as_text:
+        data["transforms"] = json.dumps(meta)
+    else:
+        files.append(transforms_part(meta))
+    return c.post("/models", files=files, data=data)
+
+
+def wait_job(c: TestClient, job_id: str, timeout: float = 120.0, until=None) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = c.get(f"/jobs/{job_id}").json()
+        if (until or (lambda j: j["status"] not in ("pending", "running")))(job):
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} did not finish: {job}")
+
+
+def zip_bytes(folder: Path, top: str | None = None) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for p in sorted(folder.rglob("*")):
+            if p.is_file():
+                zf.write(p, f"{top or folder.name}/{p.relative_to(folder).as_posix()}")
+    return buf.getvalue()
+
+
+def png(img: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+def decode_png(b64: str) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+# --- fixtures -----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def synth_class(tmp_path_factory) -> Path:
+    from core.synth import SynthConfig, generate_class
+
+    out = tmp_path_factory.mktemp("synth")
+    return generate_class(out, 0, seed=0,
+                          config=SynthConfig.cpu(size=32, train_views=24, test_per_type=1))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, synth_class) -> dict:
+    """One model trained through the API; the app is shut down afterwards, so each test
+    that uses it starts a new app over the same directories (a restart)."""
+    root = tmp_path_factory.mktemp("service")
+    with client(root) as c:
+        # 20 views: two are held out, and calibration runs a detection on each
+        r = upload(c, synth_class, views=20, transforms_as_text=True)
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert r.headers["location"] == f"/jobs/{job['id']}"
+        assert job["status"] in ("pending", "running") and job["views"] == 20
+        done = wait_job(c, job["id"])
+        assert done["status"] == "succeeded", done
+    return {"root": root, "job": done, "model_id": done["model_id"]}
+
+
+# --- the document -------------------------------------------------------------------------
+def test_openapi_file_is_what_the_app_serves(tmp_path):
+    with client(tmp_path) as c:
+        served = c.get("/openapi.json").json()
+    assert json.loads(OPENAPI_PATH.read_text()) == served, \
+        "openapi/openapi.json is stale: run python -m service.openapi"
+    paths = served["paths"]
+    for path, method in [("/models", "post"), ("/models", "get"), ("/models/{model_id}", "get"),
+                         ("/models/{model_id}", "patch"), ("/models/{model_id}", "delete"),
+                         ("/models/{model_id}/cloud.ply", "get"),
+                         ("/models/{model_id}/detect", "post"), ("/detect", "post"),
+                         ("/jobs", "get"), ("/jobs/{job_id}", "get"),
+                         ("/jobs/{job_id}/cancel", "post"), ("/v2/health/live", "get"),
+                         ("/v2/health/ready", "get"), ("/metrics", "get")]:
+        op = paths[path][method]
+        assert op.get("summary"), (path, method)
+    assert "Problem" in served["components"]["schemas"]
+
+
+# --- health, ids, errors ------------------------------------------------------------------
+def test_health_request_id_and_unknown_route(tmp_path):
+    with client(tmp_path, preload=True) as c:
+        assert c.get("/v2/health/live").json() == {"status": "live", "models": None}
+        for _ in range(50):
+            r = c.get("/v2/health/ready")
+            if r.status_code == 200:
+                break
+            time.sleep(0.1)
+        assert r.json() == {"status": "ready", "models": 0}
+        r = c.get("/v2/health/live", headers={"X-Request-ID": "line-7.cam-2"})
+        assert r.headers["x-request-id"] == "line-7.cam-2"
+        r = c.get("/v2/health/live", headers={"X-Request-ID": "bad id with spaces"})
+        assert r.headers["x-request-id"] != "bad id with spaces"
+        is_problem(c.get("/nowhere"), 404)
+        is_problem(c.get("/models/nope"), 404)
+        is_problem(c.get("/jobs/nope"), 404)
+        is_problem(c.post("/jobs/nope/cancel"), 404)
+        is_problem(c.delete("/models/nope"), 404)
+        is_problem(c.get("/models/nope/cloud.ply"), 404)
+        is_problem(c.post("/models/nope/detect", content=b"x",
+                          headers={"content-type": "image/png"}), 404)
+        is_problem(c.get("/jobs", params={"status": "sleeping"}), 422)
+
+
+# --- the whole flow -----------------------------------------------------------------------
+def test_trained_model_is_listed_downloadable_and_counted(trained, synth_class):
+    with client(trained["root"]) as c:
+        models = c.get("/models").json()["models"]
+        assert [m["id"] for m in models] == [trained["model_id"]]
+        m = c.get(f"/models/{trained['model_id']}").json()
+        assert m["product"] == "gear" and m["version"] == 1 and m["status"] == "ready"
+        assert m["gaussians"] > 0 and m["training_psnr"] > 5 and m["size"] == 32
+        assert m["job_id"] == trained["job"]["id"] and m["created"]
+        assert m["thresholds"]["calibrated_image_threshold"] is not None
+        job = c.get(f"/jobs/{trained['job']['id']}").json()
+        assert job["status"] == "succeeded" and job["progress"] == 1.0
+        assert job["holdout_psnr"] is not None and job["stage"] == "done"
+        assert c.get("/jobs", params={"product": "gear"}).json()["jobs"][0]["id"] == job["id"]
+
+        r = c.get(f"/models/{trained['model_id']}/cloud.ply")
+        assert r.status_code == 200 and r.content.startswith(b"ply\n")
+        assert b"f_dc_0" in r.content[:2000] and b"rot_3" in r.content[:2000]
+
+        text = c.get("/metrics").text
+        assert 'splatpose_training_jobs{status="succeeded"} 1.0' in text
+        assert "splatpose_models 1.0" in text
+        assert 'splatpose_build_info{' in text
+        assert 'splatpose_http_requests_total{method="GET",route="/models/{model_id}",' \
+               'status="200"}' in text
+        assert "splatpose_http_request_duration_seconds_bucket" in text
+
+
+def test_archive_upload_long_job_conflicts_queue_and_cancel(tmp_path, synth_class, trained):
+    """A zip of the class folder: the product defaults to the folder's name. While that long
+    job runs: 409 for the same product, 503 when the queue is full, detection answers;
+    then cancel."""
+    root = tmp_path / "svc"
+    shutil.copytree(trained["root"], root)
+    with client(root, queue_size=0) as c:
+        r = c.post("/models", files={"archive": ("class.zip", zip_bytes(synth_class),
+                                                 "application/zip")},
+                   data={**TRAIN, "iterations": "100000"})
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert job["product"] == synth_class.name and job["source"] == "archive"
+        running = wait_job(c, job["id"], until=lambda j: j["stage"] == "training"
+                           and j["iteration"] > 0 or j["status"] not in ("pending", "running"))
+        assert running["status"] == "running", running
+        assert 0 < running["progress"] < 0.9 and running["eta_s"] > 0
+
+        body = is_problem(upload(c, synth_class, product=synth_class.name), 409)
+        assert body["job_id"] == job["id"]
+        r = upload(c, synth_class, product="other")
+        is_problem(r, 503)
+        assert int(r.headers["retry-after"]) > 0
+
+        detection = None
+        # a detection while the job trains: both make progress
+        img = (synth_class / "test" / "good" / "0.png").read_bytes()
+        pool = ThreadPoolExecutor(1)
+        detection = pool.submit(c.post, f"/models/{trained['model_id']}/detect",
+                                files={"image": ("q.png", img)})
+        later = wait_job(c, job["id"], timeout=60, until=lambda j: detection.done()
+                         or j["iteration"] > running["iteration"])
+        assert later["iteration"] > running["iteration"] or detection.done()
+
+        r = c.post(f"/jobs/{job['id']}/cancel")
+        assert r.status_code == 202 and r.json()["cancel_requested"]
+        done = wait_job(c, job["id"], timeout=60)
+        assert done["status"] == "cancelled", done
+        if detection is not None:
+            r = detection.result(timeout=300)
+            assert r.status_code == 200, r.text
+            pool.shutdown()
+        is_problem(c.post(f"/jobs/{job['id']}/cancel"), 409)
+        assert not (root / "models" / job["model_id"]).exists()
+        text = c.get("/metrics").text
+        assert 'splatpose_training_jobs{status="cancelled"} 1.0' in text
+
+
+def test_restart_keeps_models_and_jobs_and_fails_interrupted_jobs(tmp_path, trained):
+    root = tmp_path / "svc"
+    shutil.copytree(trained["root"], root)
+    records = root / "jobs" / "records"
+    done = json.loads((records / f"{trained['job']['id']}.json").read_text())
+    crashed = {**done, "id": "crashed0000000001", "model_id": "neverwritten0001",
+               "product": "crashed", "status": "running", "stage": "training",
+               "progress": 0.4, "finished": None}
+    (records / "crashed0000000001.json").write_text(json.dumps(crashed))
+    (root / "jobs" / "uploads" / "crashed0000000001" / "data").mkdir(parents=True)
+    (root / "models" / ".half-written.tmp").mkdir()  # an interrupted atomic save
+    with client(root) as c:
+        m = c.get(f"/models/{trained['model_id']}")
+        assert m.status_code == 200 and m.json()["product"] == "gear"
+        assert c.get(f"/jobs/{trained['job']['id']}").json()["status"] == "succeeded"
+        j = c.get("/jobs/crashed0000000001").json()
+        assert j["status"] == "failed" and "interrupted" in j["error"]
+        assert not (root / "models" / ".half-written.tmp").exists()
+        assert not (root / "jobs" / "uploads" / "crashed0000000001").exists()
+        # a new version of the same product gets the next version number
+        assert c.app.state.registry.next_version("gear") == 2
+
+
+def test_patch_thresholds_persist_and_reset(tmp_path, trained):
+    root = tmp_path / "svc"
+    shutil.copytree(trained["root"], root)
+    mid = trained["model_id"]
+    with client(root) as c:
+        is_problem(c.patch(f"/models/{mid}", content="image_threshold=2",
+                           headers={"content-type": "text/plain"}), 415)
+        is_problem(c.patch(f"/models/{mid}", json={"sensitivity": 3}), 422)
+        is_problem(c.patch(f"/models/{mid}", json={"threshold": 3}), 422)
+        is_problem(c.patch(f"/models/{mid}", json={}), 422)
+        is_problem(c.patch("/models/nope", json={"image_threshold": 1.0}), 404)
+        r = c.patch(f"/models/{mid}", json={"image_threshold": 123.5, "sensitivity": 0.5})
+        assert r.status_code == 200, r.text
+        th = r.json()["thresholds"]
+        assert th["image_threshold"] == pytest.approx(123.5) and th["overridden"]
+        is_problem(c.patch(f"/models/{mid}", json={"image_threshold": -1.0}), 422)
+    with client(root) as c:  # persisted
+        th = c.get(f"/models/{mid}").json()["thresholds"]
+        assert th["image_threshold"] == pytest.approx(123.5) and th["sensitivity"] == 0.5
+        r = c.patch(f"/models/{mid}", json={"image_threshold": None, "sensitivity": None})
+        th = r.json()["thresholds"]
+        assert not th["overridden"]
+        assert th["image_threshold"] == th["calibrated_image_threshold"]
+
+
+def test_delete_model(tmp_path, trained):
+    root = tmp_path / "svc"
+    shutil.copytree(trained["root"], root)
+    with client(root) as c:
+        r = c.delete(f"/models/{trained['model_id']}")
+        assert r.status_code == 204 and r.headers.get("x-request-id")
+        is_problem(c.get(f"/models/{trained['model_id']}"), 404)
+        assert c.get("/models").json() == {"models": []}
+    assert not any((root / "models").iterdir())
+
+
+# --- bad training input -------------------------------------------------------------------
+def _meta(cls: Path) -> dict:
+    return json.loads((cls / "transforms.json").read_text())
+
+
+def test_bad_training_uploads(tmp_path, synth_class):
+    cls = synth_class
+    meta = _meta(cls)
+    names = sorted(p.name for p in (cls / "train" / "good").glob("*.png"))
+    first = (cls / "train" / "good" / names[0]).read_bytes()
+    with client(tmp_path, max_upload_mb=2) as c:
+        post = c.post
+        is_problem(post("/models", json={"images": []}), 415)
+        is_problem(post("/models", files=image_parts(cls), data=TRAIN), 422)  # no poses
+        is_problem(post("/models", files=[transforms_part(meta)], data=TRAIN), 422)
+        is_problem(post("/models", data=TRAIN), 415)  # urlencoded: not multipart
+        is_problem(post("/models", files=image_parts(cls) + [transforms_part(b"{not json")],
+                        data=TRAIN), 422)
+        is_problem(post("/models", files=image_parts(cls) + [transforms_part(b"[1, 2]")],
+                        data=TRAIN), 422)
+        # a frame without its matrix: the dataset reader's message comes back
+        broken = json.loads(json.dumps(meta))
+        del broken["frames"][3]["transform_matrix"]
+        body = is_problem(post("/models", files=image_parts(cls) + [transforms_part(broken)],
+                               data=TRAIN), 422)
+        assert "transform_matrix" in body["detail"] and "uploads" not in body["detail"]
+        broken = json.loads(json.dumps(meta))
+        broken["frames"][2]["transform_matrix"] = [[1, 0], [0, 1]]
+        is_problem(post("/models", files=image_parts(cls) + [transforms_part(broken)],
+                        data=TRAIN), 422)
+        # an image whose pose is missing; a frame whose image is missing
+        fewer = {**meta, "frames": meta["frames"][1:]}
+        body = is_problem(post("/models", files=image_parts(cls) + [transforms_part(fewer)],
+                               data=TRAIN), 422)
+        assert "without a pose" in body["detail"]
+        body = is_problem(post("/models", files=image_parts(cls, names[1:])
+                               + [transforms_part(meta)], data=TRAIN), 422)
+        assert "no uploaded image" in body["detail"]
+        # undecodable, truncated and non-image parts
+        files = image_parts(cls, names[1:]) + [("images", (names[0], first[: len(first) // 2],
+                                                           "image/png")),
+                                               transforms_part(meta)]
+        assert "truncated" in is_problem(post("/models", files=files, data=TRAIN),
+                                         422)["detail"]
+        files = image_parts(cls, names[1:]) + [("images", (names[0], b"hello", "text/plain")),
+                                               transforms_part(meta)]
+        is_problem(post("/models", files=files, data=TRAIN), 415)
+        # too few views
+        few = {**meta, "frames": [f for f in meta["frames"]
+                                  if Path(f["file_path"]).name in names[:3]]}
+        body = is_problem(post("/models", files=image_parts(cls, names[:3])
+                               + [transforms_part(few)], data=TRAIN), 422)
+        assert "too few views" in body["detail"]
+        # one image of another shape
+        odd = np.full((16, 32, 3), 255, np.uint8)
+        files = image_parts(cls, names[1:]) + [("images", (names[0], png(odd), "image/png")),
+                                               transforms_part(meta)]
+        is_problem(post("/models", files=files, data=TRAIN), 422)
+        # bad settings, unknown fields
+        for bad in ({"size": "huge"}, {"preset": "gpu-farm"}, {"iterations": "0"},
+                    {"product": "../etc"}, {"colour": "red"}):
+            is_problem(post("/models", files=image_parts(cls) + [transforms_part(meta)],
+                            data={**TRAIN, **bad}), 422)
+        # both kinds of data at once
+        is_problem(post("/models", files=image_parts(cls) + [
+            transforms_part(meta), ("archive", ("a.zip", zip_bytes(cls), "application/zip"))],
+            data=TRAIN), 422)
+        # over the size limit (2 MiB here)
+        big = c.post("/models", files={"archive": ("big.zip", b"PK\x03\x04" + bytes(3 << 20))},
+                     data=TRAIN)
+        is_problem(big, 413)
+
+        def chunks():  # no Content-Length: the limit applies as the body streams in
+            for _ in range(40):
+                yield b"x" * (100 * 1024)
+
+        is_problem(c.post("/models", content=chunks(),
+                          headers={"content-type": "multipart/form-data; boundary=abc"}), 413)
+        assert c.get("/jobs").json() == {"jobs": []}  # nothing was queued
+        assert list((tmp_path / "jobs" / "uploads").iterdir()) == []  # nothing left behind
+
+
+def test_bad_archives(tmp_path, synth_class):
+    def post(c, data: bytes, name="data.zip", **extra):
+        return c.post("/models", files={"archive": (name, data, "application/octet-stream")},
+                      data={**TRAIN, **extra})
+
+    with client(tmp_path, job_timeout_s=4.0) as c:
+        is_problem(post(c, b"just some text, not an archive"), 415)
+        good = zip_bytes(synth_class)
+        is_problem(post(c, good[: len(good) // 3]), 422)  # truncated zip
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as zf:
+            zf.writestr("../../evil.txt", "x")
+        body = is_problem(post(c, buf.getvalue()), 422)
+        assert "outside" in body["detail"]
+        buf = io.BytesIO()
+        with tarfile.open(fileobj=buf, mode="w:gz") as tf:
+            info = tarfile.TarInfo("cls/link")
+            info.type = tarfile.SYMTYPE
+            info.linkname = "/etc/passwd"
+            tf.addfile(info)
+        is_problem(post(c, buf.getvalue(), "cls.tar.gz"), 422)
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as zf:
+            zf.writestr("notes/readme.txt", "no dataset here")
+        assert "no dataset" in is_problem(post(c, buf.getvalue()), 422)["detail"]
+        # a tar.gz of a valid class without its transforms: the reader's message
+        buf = io.BytesIO()
+        with tarfile.open(fileobj=buf, mode="w:gz") as tf:
+            tf.add(synth_class / "train", arcname="cls/train")
+            tf.add(synth_class / "transforms.json", arcname="cls/transforms.json")
+        r = post(c, buf.getvalue(), "cls.tar.gz")
+        assert r.status_code == 202, r.text
+        assert r.json()["product"] == "cls"
+        assert not list((tmp_path / "jobs" / "uploads").glob(".tmp-*"))
+        # a worker that dies (killed, out of memory, ...) fails its job, and says so
+        job = wait_job(c, r.json()["id"], until=lambda j: j["status"] == "running")
+        manager = c.app.state.jobs
+        with manager._lock:
+            manager._running[job["id"]].process.kill()
+        done = wait_job(c, job["id"], timeout=30)
+        assert done["status"] == "failed" and "exited unexpectedly" in done["error"], done
+        # a job that runs past the time limit is stopped and fails
+        r = post(c, buf.getvalue(), "cls.tar.gz", iterations="100000")
+        assert r.status_code == 202, r.text
+        done = wait_job(c, r.json()["id"], timeout=60)
+        assert done["status"] == "failed" and "timed out" in done["error"], done
+
+
+# --- detection ----------------------------------------------------------------------------
+def test_detect_bad_input(tmp_path, trained):
+    root = tmp_path / "svc"
+    shutil.copytree(trained["root"], root)
+    mid = trained["model_id"]
+    with client(root, max_image_mb=0.05) as c:
+        url = f"/models/{mid}/detect"
+        is_problem(c.post(url, json={"image": "x"}), 415)
+        is_problem(c.post(url, content=b"GIF89a....", headers={"content-type": "image/gif"}),
+                   415)
+        is_problem(c.post(url, files={"image": ("x.txt", b"plain text")}), 415)
+        is_problem(c.post(url, files={"picture": ("q.png", b"x")}), 422)
+        is_problem(c.post(url, files={"image": ("q.png", b"")}), 422)
+        good = png(np.full((32, 32, 3), 200, np.uint8))
+        is_problem(c.post(url, files={"image": ("q.png", good[:-20])}), 422)  # truncated
+        is_problem(c.post(url, files={"image": ("q.png", good[:30])}), 422)
+        jpeg = cv2.imencode(".jpg", np.full((32, 32, 3), 200, np.uint8))[1].tobytes()
+        is_problem(c.post(url, files={"image": ("q.jpg", jpeg[: len(jpeg) // 2])}), 422)
+        is_problem(c.post(url, files={"image": ("q.png", png(np.zeros((4, 4, 3), np.uint8)))}),
+                   422)  # too small
+        big = png(np.random.default_rng(0).integers(0, 255, (200, 200, 3), dtype=np.uint8))
+        is_problem(c.post(url, files={"image": ("q.png", big)}), 413)
+        is_problem(c.post(url, files={"image": ("q.png", good)}, params={"include_map": "maybe"}),
+                   422)
+        is_problem(c.post("/detect", files={"image": ("q.png", good)}), 422)  # which model?
+        is_problem(c.post("/detect", files={"image": ("q.png", good)}, data={"model": "nope"}),
+                   404)
+        # a shape the model cannot take
+        wide = png(np.full((32, 96, 3), 255, np.uint8))
+        is_problem(c.post(url, files={"image": ("q.png", wide)}), 422)
+
+
+def test_detect_flow_and_concurrency(tmp_path, trained, synth_class):
+    root = tmp_path / "svc"
+    shutil.copytree(trained["root"], root)
+    mid = trained["model_id"]
+    good = (synth_class / "test" / "good" / "0.png").read_bytes()
+    bad = next((synth_class / "test").glob("Stains/*.png")).read_bytes()
+    app = create_app(settings(root, detect_concurrency=2, detect_wait_s=600))
+
+    async def run():
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://svc",
+                                         timeout=600) as c:
+                r = await c.post(f"/models/{mid}/detect", files={"image": ("good.png", good)})
+                assert r.status_code == 200, r.text
+                first = r.json()
+                assert first["label"] in ("normal", "anomalous")
+                assert 0 <= first["normalized_score"] <= 1
+                assert first["width"] == 32 and first["height"] == 32
+                assert np.asarray(first["pose"]["cam_to_world"]).shape == (4, 4)
+                assert len(first["pose"]["quaternion_wxyz"]) == 4
+                assert len(first["pose"]["translation"]) == 3
+                assert decode_png(first["mask_png"]).shape == (32, 32)
+                assert decode_png(first["anomaly_map_png"]).shape == (32, 32)
+                for stage in ("decode", "coarse", "refine", "score", "total"):
+                    assert first["timings"][stage] >= 0
+                assert "refine;dur=" in r.headers["server-timing"]
+
+                # at once on one model: the same image twice (multipart, without the mask)
+                # and a defective one (raw bytes, by product name, without the map)
+                rs = await asyncio.gather(
+                    c.post(f"/models/{mid}/detect", files={"image": ("a.png", good)},
+                           params={"include_mask": "false"}),
+                    c.post("/detect", content=bad, params={"model": "gear",
+                                                           "include_map": "false"},
+                           headers={"content-type": "image/png"}),
+                    c.post("/detect", files={"image": ("b.png", good)}, data={"model": mid}))
+                assert all(r.status_code == 200 for r in rs), [r.text for r in rs]
+                a, d, b = (r.json() for r in rs)
+                assert a["score"] == pytest.approx(first["score"], rel=1e-4)
+                assert b["score"] == pytest.approx(first["score"], rel=1e-4)
+                np.testing.assert_allclose(a["pose"]["cam_to_world"],
+                                           first["pose"]["cam_to_world"], atol=1e-4)
+                assert a["mask_png"] is None and a["anomaly_map_png"] is not None
+                assert d["model_id"] == mid and d["anomaly_map_png"] is None
+                assert d["mask_png"] is not None and d["score"] != first["score"]
+
+                text = (await c.get("/metrics")).text
+                assert 'splatpose_detection_stage_duration_seconds_count{stage="refine"} 4.0' \
+                       in text
+                assert 'splatpose_detections_total{label=' in text
+                assert "splatpose_models_loaded 1.0" in text
+                assert (await c.get(f"/models/{mid}")).json()["loaded"]
+
+    asyncio.run(run())
