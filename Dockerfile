@@ -48,11 +48,14 @@ RUN set -eux; \
 RUN pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX_URL}"
 
 WORKDIR /app
-COPY pyproject.toml README.md* ./
+COPY pyproject.toml constraints.txt README.md* ./
 COPY core ./core
 COPY service ./service
+COPY cli ./cli
 COPY openapi ./openapi
-RUN pip install . && python -c "import core, service.main, cv2, kornia, torch; print(torch.__version__)"
+# every other dependency at the version the project was tested with (constraints.txt)
+RUN pip install -c constraints.txt . \
+    && python -c "import core, cli.main, service.main, cv2, kornia, torch; print(torch.__version__)"
 
 RUN useradd --system --uid 10001 --home-dir /var/lib/splatpose splatpose \
     && mkdir -p /var/lib/splatpose/models /var/lib/splatpose/jobs \

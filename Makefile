@@ -1,6 +1,7 @@
 # Two commands set everything up on a fresh machine:
 #   make demo   - install, start the service and run the end-to-end demo against it
 #   make test   - install with the test extras and run the fast test suite
+#   (make lint: ruff, as CI runs it)
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
@@ -10,7 +11,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $@
 
-.PHONY: install demo serve test test-slow bench
+.PHONY: install demo serve lint test test-slow bench
 install: $(VENV)/.installed
 
 demo: install
@@ -18,6 +19,9 @@ demo: install
 
 serve: install
 	$(VENV)/bin/splatpose serve
+
+lint: install
+	$(VENV)/bin/ruff check .
 
 test: install
 	$(PY) -m pytest -q

@@ -18,7 +18,7 @@ from core import __version__
 
 from .api import errors
 from .api.middleware import RequestContextMiddleware
-from .api.routes import detect, health, jobs, models
+from .api.routes import detect, docs, health, jobs, models
 from .api.schemas import Problem
 from .domain.jobs import JobManager, JobStore
 from .domain.registry import ModelRegistry
@@ -102,7 +102,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             ready.clear()
 
     app = FastAPI(title="SplatPose inspection service", version=__version__,
-                  description=DESCRIPTION, openapi_tags=TAGS, lifespan=lifespan)
+                  description=DESCRIPTION, openapi_tags=TAGS, lifespan=lifespan,
+                  docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.registry = registry
     app.state.jobs = manager
@@ -113,6 +114,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                        body_limit=body_limit(settings))
     for module in (models, jobs, detect, health):
         app.include_router(module.router)
+    docs.install(app)
 
     def openapi() -> dict:
         if app.openapi_schema is None:

@@ -31,7 +31,7 @@ class DetectConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     score_size: int = 224
     blur_sigma: float = 4.0
-    # per-layer feature comparison ("cosine" | "l2", core.score); a calibration records the
+    # per-layer feature comparison ("cosine" | "l2", core.anomaly.score); a calibration records the
     # one its thresholds were derived with, and a calibrated detector uses that one
     feature_distance: str = "cosine"
     min_side: int = 16  # smaller query images are rejected
@@ -97,7 +97,7 @@ class Detector:
         self.apply_calibration(model.metadata.get("calibration", {}))
 
     def apply_calibration(self, cal: dict) -> None:
-        """Use the calibration metadata ``cal`` (``core.calibrate``; ``{}``: uncalibrated)
+        """Use the calibration metadata ``cal`` (``core.anomaly.calibrate``; ``{}``: uncalibrated)
         and store it in the model's metadata."""
         if cal:
             self.model.metadata["calibration"] = cal

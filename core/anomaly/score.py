@@ -108,13 +108,13 @@ def anomaly_map(
         query: ``[3, H, W]`` or ``[B, 3, H, W]`` RGB in [0, 1].
         render: the same batch of renders at the query's pose (any ``H', W'``); clamped
             to [0, 1] first.
-        extractor: a :class:`~core.features.FeatureExtractor` (its ``pyramid`` layers).
+        extractor: a :class:`~core.anomaly.features.FeatureExtractor` (its ``pyramid`` layers).
         size: both images are resized to ``size x size`` (bilinear, antialiased).
         blur_sigma: Gaussian blur of the summed map, in pixels of the ``size`` grid;
             ``None`` or 0 for none.
         rgb_weight: weight of the RGB term.
         layer_weights: one weight per pyramid layer; default 1 each (the paper). The
-            detector passes weights calibrated on normal views (``core.calibrate``).
+            detector passes weights calibrated on normal views (``core.anomaly.calibrate``).
         mask: optional ``[1, H, W]``, ``[H, W]`` or ``[B, 1, H, W]`` weights in [0, 1]
             (e.g. the render's alpha), resized to ``size`` and multiplied into the map
             after the blur. Off by default: it suppresses background differences, but

@@ -74,7 +74,8 @@ def evaluate_detection(detector, items: list[TestItem],
                        keep: Callable[[TestItem, object], None] | None = None,
                        baseline: bool = False) -> dict:
     """Detect every item; image AUROC, pixel AUROC, AUPRO, F1 at the calibrated threshold,
-    overall and per defect type (each type against the good images). ``baseline``: the
+    overall and per defect type (each type against the good images; ``images`` counts
+    both, ``good_images`` and ``defective_images`` each). ``baseline``: the
     no-pose baseline instead (each query against its most similar training image)."""
     scores, labels, maps, masks, types, secs = [], [], [], [], [], []
     for k, it in enumerate(items):
@@ -97,7 +98,8 @@ def evaluate_detection(detector, items: list[TestItem],
     def block(idx: list[int]) -> dict:
         s = [scores[i] for i in idx]
         lab = [labels[i] for i in idx]
-        out = {"images": len(idx), "image_auroc": image_auroc(s, lab),
+        out = {"images": len(idx), "good_images": len(idx) - sum(lab),
+               "defective_images": sum(lab), "image_auroc": image_auroc(s, lab),
                "pixel_auroc": pixel_auroc([maps[i] for i in idx], [masks[i] for i in idx]),
                "aupro": aupro([maps[i] for i in idx], [masks[i] for i in idx])}
         if thr is not None:

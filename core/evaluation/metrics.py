@@ -70,7 +70,7 @@ def _pairs(maps, masks) -> tuple[list[np.ndarray], list[np.ndarray]]:
     for i, (m, g) in enumerate(zip(ms, gs)):
         if m.shape != g.shape:
             raise ValueError(f"map {i} is {m.shape} but its mask is {g.shape} "
-                             f"(resize the map first: core.score.resize_map)")
+                             f"(resize the map first: core.anomaly.score.resize_map)")
     maps_f = [m if m.dtype in (np.float32, np.float64) else m.astype(np.float64) for m in ms]
     if not all(np.all(np.isfinite(m)) for m in maps_f):
         raise ValueError("maps contain nan or inf")

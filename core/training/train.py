@@ -38,7 +38,7 @@ class TrainProgress:
     gaussians: int
     elapsed_s: float
     eta_s: float
-    stage: str = "train"  # "train", then "calibrate" (core.pipeline)
+    stage: str = "train"  # "train", then "calibrate" (core.training.pipeline)
 
     @property
     def fraction(self) -> float:

@@ -54,7 +54,7 @@ class JobRecord:
     views: int
     source: str
     config: dict  # JobConfig fields
-    train_config: dict  # core.train.TrainConfig.to_dict()
+    train_config: dict  # core.training.TrainConfig.to_dict()
     status: str = "pending"
     progress: float = 0.0
     stage: str = "queued"

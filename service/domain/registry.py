@@ -1,6 +1,6 @@
 """The model store: product model directories under ``model_dir``, and their detectors.
 
-A model is a directory written by :meth:`core.model.ProductModel.save` (atomically), named
+A model is a directory written by :meth:`core.io.model_dir.ProductModel.save` (atomically), named
 by its id. The registry reads every ``model.json`` at start-up; a model's detector
 (:class:`core.anomaly.Detector`) is loaded once, on first use or by the preload at start-up,
 and kept. Any directory with a ``model.json`` counts, so a model written by

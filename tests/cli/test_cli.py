@@ -42,3 +42,74 @@ def test_train_and_render_commands(tiny_class, tmp_path, capsys):
     assert main(["render", str(out), "--transforms", str(tiny_class / "transforms.json"),
                  "--size", "32", "--out", str(tmp_path / "renders")]) == 0
     assert len(list((tmp_path / "renders").glob("*.png"))) == 105
+    assert main(["render", str(out), "--transforms", str(tiny_class / "transforms.json"),
+                 "--out", str(tmp_path / "full")]) == 0  # at the model's own size
+    import cv2
+
+    assert cv2.imread(str(next((tmp_path / "full").glob("*.png")))).shape[:2] == (40, 40)
+
+
+# --- a first time without rough edges: one readable line, exit code 2 ---------------------
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err  # one line, no traceback
+    return err[0]
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["train", "DATA", "--out", "m", "--size", "-5"], "--size"),
+    (["train", "DATA", "--out", "m", "--iterations", "0"], "--iterations"),
+    (["synth", "OUT", "--classes", "0"], "--classes"),
+    (["train", "no/such/folder", "--out", "m"], "no/such/folder"),
+    (["detect", "MODEL", "IMAGE", "--overlay", "no/such/dir/o.png"], "no/such/dir"),
+])
+def test_bad_options_are_one_line(argv, names, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for placeholder in ("DATA", "MODEL", "IMAGE"):
+        (tmp_path / placeholder).mkdir()
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    line = _error_line(capsys)
+    assert line.startswith(f"splatpose {argv[0]}: error:") and names in line, line
+
+
+def test_data_errors_are_one_line(tmp_path, capsys):
+    truncated = tmp_path / "cut.png"
+    truncated.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 20)
+    (tmp_path / "model").mkdir()
+    assert main(["detect", str(tmp_path / "model"), str(truncated)]) == 2
+    assert "model" in _error_line(capsys)
+    cls = tmp_path / "cls"
+    (cls / "train" / "good").mkdir(parents=True)
+    (cls / "transforms.json").write_text(json.dumps({"not": "transforms"}))
+    assert main(["train", str(cls), "--out", str(tmp_path / "m")]) == 2
+    line = _error_line(capsys)
+    assert "transforms.json" in line and "camera_angle_x" in line
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith("splatpose ")
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert "a first run" in out and "splatpose serve" in out
+
+
+def test_dataset_command(tiny_class, tmp_path, capsys):
+    assert main(["dataset", str(tiny_class), "--size", "20"]) == 0
+    assert "mad layout" in capsys.readouterr().out
+    assert main(["dataset", str(tmp_path)]) == 2
+    assert "neither a MAD-Sim" in _error_line(capsys)
+
+
+def test_synth_writes_the_views_asked_for(tmp_path, capsys):
+    args = [str(tmp_path), "--classes", "1", "--size", "24", "--train-views", "24",
+            "--test-per-type", "1", "--seed", "3"]
+    assert main(["synth", *args]) == 0
+    assert "[1/1] 00Brickling" in capsys.readouterr().out
+    assert len(list((tmp_path / "00Brickling" / "train" / "good").glob("*.png"))) == 24
+    assert main(["synth", *args]) == 2  # refuses to overwrite without --overwrite
+    assert "exists" in _error_line(capsys)
