@@ -21,6 +21,7 @@ from .api.middleware import RequestContextMiddleware
 from .api.routes import detect, docs, health, jobs, models
 from .api.schemas import Problem
 from .domain.jobs import JobManager, JobStore
+from .domain.load import DetectionLoad
 from .domain.registry import ModelRegistry
 from .settings import Settings
 from .telemetry import Metrics
@@ -64,7 +65,7 @@ def body_limit(settings: Settings):
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     metrics = Metrics()
-    registry = ModelRegistry(settings.model_dir, settings.device)
+    registry = ModelRegistry(settings.model_dir, settings.device, settings.serialize_per_model)
     store = JobStore(settings.job_dir)
     ready = threading.Event()
 
@@ -80,9 +81,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.detect_slots = asyncio.Semaphore(settings.detect_concurrency)
+        app.state.detect_load = DetectionLoad(settings.detect_concurrency)
         app.state.staging_slots = asyncio.Semaphore(2)
         n = await asyncio.to_thread(registry.scan)
         await asyncio.to_thread(manager.start)
+        n -= await asyncio.to_thread(reconcile, registry, manager, settings)
         log.info("model store %s: %d models; job store %s", settings.model_dir, n,
                  settings.job_dir)
         if settings.preload:
@@ -129,3 +132,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.openapi = openapi
     return app
+
+
+def reconcile(registry: ModelRegistry, manager: JobManager, settings: Settings) -> int:
+    """The rule at start-up: a model directory whose metadata names a training job that
+    did not succeed (a worker that outlived a crashed server, say) is moved to
+    ``<job_dir>/quarantine/`` and never served; models without a job id (copied in from
+    ``splatpose train``) and models of unknown jobs are kept. Returns how many moved."""
+    moved = 0
+    for entry in registry.list():
+        job_id = entry.metadata.get("job_id")
+        status = manager.status_of(job_id) if isinstance(job_id, str) else None
+        if status is not None and status != "succeeded":
+            registry.quarantine(entry.id, settings.job_dir / "quarantine",
+                                f"its job {job_id} is {status}")
+            moved += 1
+    return moved

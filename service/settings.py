@@ -35,7 +35,8 @@ class Settings(BaseSettings):
     max_files: int = Field(5000, gt=0, description="most files in one training upload")
     max_image_pixels: int = Field(50_000_000, gt=0,
                                   description="largest image (width x height) accepted")
-    min_image_side: int = Field(8, gt=0, description="smallest image side accepted (pixels)")
+    min_image_side: int = Field(16, ge=16, description="smallest image side accepted (pixels); "
+                                                           "the detector needs 16")
     min_views: int = Field(4, ge=1, description="fewest posed views a training upload needs")
     detect_concurrency: int = Field(2, ge=1, description="detections running at once")
     detect_wait_s: float = Field(30.0, gt=0,
@@ -57,6 +58,22 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="`splatpose serve` bind address")
     port: int = Field(8000, description="`splatpose serve` port")
     log_level: str = Field("info", description="uvicorn/logging level")
+    detect_keys: str = Field("", description="comma-separated API keys that may detect and "
+                                             "read models (empty: no keys)")
+    manage_keys: str = Field("", description="comma-separated API keys that may do "
+                                             "everything (empty: no keys)")
+
+    @property
+    def detect_key_list(self) -> list[str]:
+        return [k.strip() for k in self.detect_keys.split(",") if k.strip()]
+
+    @property
+    def manage_key_list(self) -> list[str]:
+        return [k.strip() for k in self.manage_keys.split(",") if k.strip()]
+
+    @property
+    def auth_enabled(self) -> bool:
+        return bool(self.detect_key_list or self.manage_key_list)
 
     @property
     def max_upload_bytes(self) -> int:

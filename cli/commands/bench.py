@@ -2,6 +2,7 @@
 
 ``raster``: the rasterizer's speed and memory on a compact object-centred scene.
 ``mad``: train and evaluate every class of a MAD-layout root; the MAD-style table.
+``load``: clients hammering ``POST /detect`` of a service on loopback, round after round.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def _ints(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("benchmark", choices=["raster", "mad"], help="which benchmark")
+    parser.add_argument("benchmark", choices=["raster", "mad", "load"], help="which benchmark")
     parser.add_argument("--json", action="store_true", help="raster: print one JSON object")
     g = parser.add_argument_group("raster")
     g.add_argument("--runs", type=positive_int, default=5,
@@ -62,6 +63,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     m.add_argument("--models-dir", help="mad: where to write models (default DATA_ROOT-models)")
     m.add_argument("--reuse", action="store_true", help="mad: reuse models already trained there")
     m.add_argument("--quiet", action="store_true", help="mad: no per-image lines")
+    ld = parser.add_argument_group("load")
+    ld.add_argument("--model-dir", dest="load_model", help="load: a model directory; a service "
+                    "is started on a free loopback port over a temporary copy of it")
+    ld.add_argument("--image", help="load: the PNG every client sends")
+    ld.add_argument("--clients", type=positive_int, default=32, help="load: concurrent clients")
+    ld.add_argument("--seconds", type=positive_int, default=60, help="load: length of a round")
+    ld.add_argument("--rounds", type=positive_int, default=3, help="load: rounds, one after another")
+    ld.add_argument("--url", help="load: an already running service (loopback) instead")
+    ld.add_argument("--model-id", help="load: with --url, the model to detect with")
+    ld.add_argument("--pid", type=positive_int, help="load: with --url, the server's pid (for RSS)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(result))
         return 0
+    if args.benchmark == "load":
+        return _load(args)
     if not args.data_root:
         raise UserError("bench mad needs DATA_ROOT, a folder of MAD-layout classes")
     root = Path(args.data_root)
@@ -82,4 +95,49 @@ def run(args: argparse.Namespace) -> int:
                        log_images=not args.quiet)
     print(markdown_table(result["classes"], result["mean"]))
     print(json.dumps({"preset": args.preset, **result}))
+    return 0
+
+
+def _load(args: argparse.Namespace) -> int:
+    import shutil
+    import tempfile
+
+    from service.loadtest import load_round
+
+    if not args.image:
+        raise UserError("bench load needs --image PNG")
+    image = Path(args.image).read_bytes()
+    if args.url:
+        if not args.model_id:
+            raise UserError("bench load --url needs --model-id")
+        url, model_id, pid, server, work = args.url.rstrip("/"), args.model_id, args.pid, None, None
+    else:
+        if not args.load_model:
+            raise UserError("bench load needs --model-dir (or --url with --model-id)")
+        from .demo import start_server, wait_ready
+
+        work = Path(tempfile.mkdtemp(prefix="splatpose-load-"))
+        model_id = Path(args.load_model).resolve().name
+        shutil.copytree(args.load_model, work / "models" / model_id)
+        server, url = start_server("http://127.0.0.1:0", work)
+        pid = server.pid
+    try:
+        if server is not None:
+            import httpx
+
+            with httpx.Client(base_url=url, timeout=30) as http:
+                wait_ready(http, 120)
+        rounds = []
+        for k in range(args.rounds):
+            r = load_round(url, model_id, image, clients=args.clients, seconds=args.seconds,
+                           pid=pid)
+            rounds.append(r)
+            log(f"round {k + 1}/{args.rounds}: {json.dumps(r)}")
+        print(json.dumps({"url": url, "model": model_id, "rounds": rounds}))
+    finally:
+        if server is not None:
+            server.terminate()
+            server.wait(30)
+        if work is not None:
+            shutil.rmtree(work, ignore_errors=True)
     return 0

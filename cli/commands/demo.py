@@ -54,9 +54,9 @@ def run(args: argparse.Namespace) -> int:
         if not _answers(url):
             if args.no_start:
                 raise UserError(f"no service answers at {url}")
-            server, url = _start_server(url, work)
+            server, url = start_server(url, work)
         with httpx.Client(base_url=url, timeout=600) as http:
-            _wait_ready(http, args.timeout)
+            wait_ready(http, args.timeout)
             code = _demo(http, args, work)
         if server is None:
             print(f"the API is described at {url}/docs")
@@ -84,7 +84,9 @@ def _answers(url: str) -> bool:
         return False
 
 
-def _start_server(url: str, work: Path):
+def start_server(url: str, work: Path):
+    """``splatpose serve`` in a child process over ``work``'s stores, at ``url``'s host and
+    port (a free port when that one is taken); returns the process and its URL."""
     parsed = urlparse(url)
     host = parsed.hostname or "127.0.0.1"
     port = parsed.port or 8000
@@ -109,7 +111,8 @@ def _port_free(host: str, port: int) -> bool:
     return True
 
 
-def _wait_ready(http, timeout: float) -> None:
+def wait_ready(http, timeout: float) -> None:
+    """Poll ``/v2/health/ready`` until it answers 200 (``UserError`` after ``timeout``)."""
     import httpx
 
     deadline = time.monotonic() + min(timeout, 120)

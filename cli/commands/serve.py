@@ -38,7 +38,23 @@ def run(args: argparse.Namespace) -> int:
     settings = settings_from(args)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not settings.auth_enabled and not _loopback(settings.host):
+        logging.getLogger("splatpose.service").warning(
+            "serving on %s without API keys: anyone who reaches this port can create, "
+            "change and delete models; set SPLATPOSE_MANAGE_KEYS (and SPLATPOSE_DETECT_KEYS)",
+            settings.host)
     app = create_app(settings)
     uvicorn.run(app, host=settings.host, port=settings.port,
                 log_level=settings.log_level.lower(), timeout_graceful_shutdown=20)
     return 0
+
+
+def _loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

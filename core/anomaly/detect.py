@@ -9,6 +9,7 @@ state; the lazily filled SIFT cache of the coarse search is guarded by a lock).
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -139,6 +140,12 @@ class Detector:
                 raise ValueError(f"{name} must be positive, got {value}")
         if sensitivity is not None and not 0.0 <= sensitivity <= 1.0:
             raise ValueError(f"sensitivity must lie in [0, 1], got {sensitivity}")
+        f = 2.0 ** (1.0 - 2.0 * (self.sensitivity if sensitivity is None else sensitivity))
+        for name, value in (("image_threshold", image_threshold or self.image_threshold),
+                            ("pixel_threshold", pixel_threshold or self.pixel_threshold)):
+            if value is not None and not (math.isfinite(value * f) and value * f > 1e-12):
+                raise ValueError(f"{name} {value:g} with sensitivity gives a threshold in "
+                                 f"force of {value * f:g}; it must stay positive and finite")
         cal = self.model.metadata.setdefault("calibration", {})
         cal.setdefault("feature_distance", self.feature_distance)
         if image_threshold is not None:

@@ -42,13 +42,19 @@ def target_size(width: int, height: int, size: Size) -> tuple[int, int]:
     return w, h
 
 
-def decode_rgb(data: bytes, source: str) -> np.ndarray:
-    """Bytes of an image file -> ``[H, W, 3]`` float32 RGB in [0, 1], alpha onto white."""
+def decode_rgb(data: bytes, source: str, max_side: int | None = None) -> np.ndarray:
+    """Bytes of an image file -> ``[H, W, 3]`` float32 RGB in [0, 1], alpha onto white.
+    With ``max_side``, a larger image is shrunk (area filter, aspect kept) while its pixels
+    are still integers, before any float copy exists."""
     buf = np.frombuffer(data, dtype=np.uint8)
     arr = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
     if arr is None:
         raise DatasetError(f"{source}: cannot decode image data ({len(data)} bytes; "
                            f"expected PNG, JPEG or another format OpenCV reads)")
+    if max_side is not None and max(arr.shape[:2]) > max_side:
+        h0, w0 = arr.shape[:2]
+        s = max_side / max(h0, w0)
+        arr = resize_array(arr, max(1, round(w0 * s)), max(1, round(h0 * s)))
     if arr.dtype == np.uint8:
         img = arr.astype(np.float32) / 255.0
     elif arr.dtype == np.uint16:
@@ -105,11 +111,13 @@ def to_tensor(img: np.ndarray) -> Tensor:
     return torch.from_numpy(np.clip(img, 0.0, 1.0).transpose(2, 0, 1).copy())
 
 
-def decode_image(data: bytes, size: Size = None, source: str = "image data") -> Tensor:
+def decode_image(data: bytes, size: Size = None, source: str = "image data",
+                 max_side: int | None = None) -> Tensor:
     """Decode the bytes of an image file (e.g. an upload) to ``[3, H, W]`` float32 in [0, 1];
-    RGBA is composited onto white. Raises :class:`DatasetError` (a ``ValueError``) when the
-    bytes are not an image."""
-    img = decode_rgb(bytes(data), source)
+    RGBA is composited onto white; ``max_side`` shrinks a larger image early (see
+    :func:`decode_rgb`). Raises :class:`DatasetError` (a ``ValueError``) when the bytes are
+    not an image."""
+    img = decode_rgb(bytes(data), source, max_side)
     w, h = target_size(img.shape[1], img.shape[0], size)
     return to_tensor(resize_array(img, w, h))
 

@@ -45,3 +45,16 @@ def json_number(value, digits: int | None = None) -> float | None:
     if not math.isfinite(f):
         return None
     return round(f, digits) if digits is not None else f
+
+
+def parse_json(raw: bytes | str):
+    """JSON text (UTF-8 bytes or a string) -> Python objects; ``ValueError`` with a readable
+    message for anything that is not (bad encoding, bad syntax, nesting too deep)."""
+    try:
+        return json.loads(raw)
+    except UnicodeDecodeError as e:
+        raise ValueError(f"not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except RecursionError:
+        raise ValueError("not usable JSON (nested too deeply)") from None

@@ -7,8 +7,8 @@ and with or without an image extension (:func:`frame_key` is the one normalisati
 
 from __future__ import annotations
 
-import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -17,6 +17,35 @@ import torch
 
 from ..geometry.camera import Camera
 from .images import IMAGE_EXTS, DatasetError
+from .jsonio import parse_json
+
+MAX_PATH_CHARS = 1024  # a file_path longer than this is refused
+MAX_NAME_BYTES = 255  # and so is one with a longer part (the usual file-name limit)
+MAX_COORDINATE = 1e6  # |entry| of a transform_matrix; larger ones overflow downstream
+
+
+def relative_path(file_path: str) -> PurePosixPath:
+    """The one confinement rule for a ``file_path`` that came from a file or a client: a
+    relative path inside the dataset folder. Backslashes count as slashes and leading
+    ``./`` are dropped; an absolute path, a drive, ``..``, NUL or another control character,
+    a part over 255 bytes or a path over 1024 characters is a ``ValueError``.
+
+    >>> relative_path("./train\\r_0.png")
+    PurePosixPath('train/r_0.png')
+    """
+    p = file_path.replace("\\", "/").strip()
+    while p.startswith("./"):
+        p = p[2:]
+    rel = PurePosixPath(p)
+    if (not p or len(p) > MAX_PATH_CHARS or rel.is_absolute() or ".." in rel.parts
+            or re.match(r"^[A-Za-z]:", p) or any(ord(c) < 32 for c in p)
+            or any(len(part.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES
+                   for part in rel.parts)):
+        shown = file_path if len(file_path) <= 80 else file_path[:77] + "..."
+        raise ValueError(f"file_path {shown!r} must be a relative path inside the dataset "
+                         f"folder (no '..', no absolute path, no control characters, parts "
+                         f"of at most {MAX_NAME_BYTES} bytes)")
+    return rel
 
 
 def frame_key(file_path: str) -> str:
@@ -50,8 +79,8 @@ def read_transforms(path: Path) -> tuple[float, list[Frame]]:
     if not path.is_file():
         raise DatasetError(f"{path}: transforms file not found")
     try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        meta = parse_json(path.read_bytes())
+    except (OSError, ValueError) as e:
         raise DatasetError(f"{path}: not a readable JSON file ({e})") from e
     if not isinstance(meta, dict):
         raise DatasetError(f"{path}: expected a JSON object with camera_angle_x and frames")
@@ -84,6 +113,9 @@ def read_transforms(path: Path) -> tuple[float, list[Frame]]:
             raise DatasetError(f"{where}: transform_matrix must be 4x4, got shape {m.shape}")
         if not np.all(np.isfinite(m)):
             raise DatasetError(f"{where}: transform_matrix has non-finite entries")
+        if np.abs(m).max() > MAX_COORDINATE:
+            raise DatasetError(f"{where}: transform_matrix entries must lie within "
+                               f"+-{MAX_COORDINATE:g}")
         if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
             raise DatasetError(f"{where}: transform_matrix last row must be [0, 0, 0, 1]")
         if abs(np.linalg.det(m[:3, :3])) < 1e-8:
@@ -93,19 +125,24 @@ def read_transforms(path: Path) -> tuple[float, list[Frame]]:
 
 
 def candidates(root: Path, file_path: str) -> list[Path]:
-    rel = file_path.replace("\\", "/")
-    while rel.startswith("./"):
-        rel = rel[2:]
-    p = root / rel
+    """The files ``file_path`` may name under ``root`` (as given, or with an image
+    extension); ``ValueError`` when it breaks :func:`relative_path`'s rule."""
+    p = root / relative_path(file_path)
     if p.suffix.lower() in IMAGE_EXTS:
         return [p]
     return [p] + [p.with_name(p.name + ext) for ext in IMAGE_EXTS]
 
 
 def resolve(root: Path, file_path: str) -> Path | None:
+    """The image file ``file_path`` names, which must lie inside ``root`` once links are
+    followed; ``None`` when there is none. ``ValueError`` for a path outside the rule."""
+    top = root.resolve()
     for p in candidates(root, file_path):
-        if p.is_file():
-            return p
+        try:
+            if p.is_file() and p.resolve().is_relative_to(top):
+                return p
+        except (OSError, ValueError):  # a name the file system cannot take
+            continue
     return None
 
 
@@ -115,7 +152,10 @@ def frames_by_image(json_path: Path) -> tuple[float, dict[Path, Frame]]:
     root = json_path.parent
     by_image: dict[Path, Frame] = {}
     for fr in frames:
-        p = resolve(root, fr.file_path)
+        try:
+            p = resolve(root, fr.file_path)
+        except ValueError as e:
+            raise DatasetError(f"{json_path}: frame {fr.index}: {e}") from None
         if p is None:
             raise DatasetError(f"{json_path}: frame {fr.index} file_path {fr.file_path!r}: "
                                f"image not found (looked for "

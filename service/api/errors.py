@@ -18,6 +18,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from ..domain import errors as domain
 
@@ -134,10 +135,16 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
         detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+        headers = dict(getattr(exc, "headers", None) or {})
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no route {request.method} {request.url.path}"
-        return problem_response(request, exc.status_code, detail,
-                                headers=getattr(exc, "headers", None))
+        if exc.status_code == 405:  # every method of every route at this path
+            allowed = sorted(m for m in ("GET", "POST", "PUT", "PATCH", "DELETE")
+                             if any(r.matches({**request.scope, "method": m})[0] == Match.FULL
+                                    for r in request.app.router.routes))
+            headers["Allow"] = ", ".join(allowed)
+            detail = f"{request.method} is not allowed here; allowed: {headers['Allow']}"
+        return problem_response(request, exc.status_code, detail, headers=headers)
 
 
 # What the OpenAPI document says an error looks like.

@@ -48,9 +48,21 @@ class RequestContextMiddleware:
             rid = uuid.uuid4().hex
         scope.setdefault("state", {})["request_id"] = rid
         start = time.perf_counter()
-        status = {"code": 500, "started": False}
+        status = {"code": 500, "started": False, "too_large": False, "replaced": False}
+        limit = self.body_limit(scope["method"], scope["path"])
 
         async def send_wrapper(message):
+            if status["replaced"]:
+                return  # the app's answer to a body cut off at the limit: already a 413
+            if message["type"] == "http.response.start" and status["too_large"]:
+                # the app turned the cut-off body into its own error (FastAPI answers 400
+                # for a JSON body it could not read): the answer is the limit's 413
+                status["replaced"] = True
+                await self._problem(send_wrapper_raw, scope, rid, BodyTooLarge(limit))
+                return
+            await send_wrapper_raw(message)
+
+        async def send_wrapper_raw(message):
             if message["type"] == "http.response.start":
                 status["code"] = message["status"]
                 status["started"] = True
@@ -60,7 +72,6 @@ class RequestContextMiddleware:
                 message = {**message, "headers": hdrs}
             await send(message)
 
-        limit = self.body_limit(scope["method"], scope["path"])
         try:
             declared = int(headers.get("content-length", "0") or 0)
         except ValueError:
@@ -69,7 +80,7 @@ class RequestContextMiddleware:
             if declared > limit:
                 await self._problem(send_wrapper, scope, rid, BodyTooLarge(limit))
             else:
-                await self.app(scope, self._limited(receive, limit), send_wrapper)
+                await self.app(scope, self._limited(receive, limit, status), send_wrapper)
         except Exception as exc:  # noqa: BLE001 - answer instead of dropping the connection
             if isinstance(exc, Problem):
                 problem = exc
@@ -78,8 +89,10 @@ class RequestContextMiddleware:
                               scope["path"], rid)
                 problem = Problem(500, "internal error; the request id identifies it in the "
                                        "service's log", kind="internal-error")
+            if status["too_large"]:
+                problem = BodyTooLarge(limit)
             if not status["started"]:
-                await self._problem(send_wrapper, scope, rid, problem)
+                await self._problem(send_wrapper_raw, scope, rid, problem)
         finally:
             route = scope.get("route")
             label = getattr(route, "path", None) or "unmatched"
@@ -88,7 +101,7 @@ class RequestContextMiddleware:
                 time.perf_counter() - start)
 
     @staticmethod
-    def _limited(receive, limit: int):
+    def _limited(receive, limit: int, status: dict):
         seen = 0
 
         async def limited_receive():
@@ -97,6 +110,7 @@ class RequestContextMiddleware:
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > limit:
+                    status["too_large"] = True
                     raise BodyTooLarge(limit)
             return message
 

@@ -8,6 +8,7 @@ from typing import Literal, Optional
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 JobStatus = Literal["pending", "running", "succeeded", "failed", "cancelled"]
+MIN_THRESHOLD, MAX_THRESHOLD = 1e-9, 1e12  # stay positive and finite after sensitivity
 PRODUCT_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 
 
@@ -126,11 +127,18 @@ class ModelPatch(BaseModel):
     """Change how a model decides, without retraining. A field set to ``null`` goes back to
     the calibrated value; a field left out is unchanged."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # a number is a JSON number
 
-    image_threshold: Optional[float] = None
-    pixel_threshold: Optional[float] = None
-    sensitivity: Optional[float] = Field(None, ge=0.0, le=1.0)
+    image_threshold: Optional[float] = Field(
+        None, ge=MIN_THRESHOLD, le=MAX_THRESHOLD,
+        description="image-score threshold (1e-9 to 1e12); the threshold in force is this times "
+                    "2^(1 - 2 sensitivity), and must stay positive and finite")
+    pixel_threshold: Optional[float] = Field(
+        None, ge=MIN_THRESHOLD, le=MAX_THRESHOLD,
+        description="anomaly-map threshold of the mask (1e-9 to 1e12)")
+    sensitivity: Optional[float] = Field(
+        None, ge=0.0, le=1.0, description="0..1: 0.5 keeps the thresholds as set, 1 halves "
+                                          "them, 0 doubles them")
 
     @field_validator("image_threshold", "pixel_threshold", "sensitivity")
     @classmethod

@@ -57,9 +57,10 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def check_image(data: bytes, name: str, *, min_side: int, max_pixels: int) -> str:
-    """The format of ``data``; :class:`BadInput` / :class:`UnsupportedMedia` unless it is a
-    complete PNG or JPEG of an acceptable size."""
+def check_image(data: bytes, name: str, *, min_side: int,
+                max_pixels: int) -> tuple[str, int, int]:
+    """``(format, width, height)`` of ``data`` from its header; :class:`BadInput` /
+    :class:`UnsupportedMedia` unless it is a complete PNG or JPEG of an acceptable size."""
     fmt = image_format(data)
     if fmt is None:
         raise UnsupportedMedia(f"{name}: not a PNG or JPEG image (the first bytes are "
@@ -83,14 +84,15 @@ def check_image(data: bytes, name: str, *, min_side: int, max_pixels: int) -> st
     if w * h > max_pixels:
         raise BadInput(f"{name}: image is {w}x{h} = {w * h} pixels; the limit is "
                         f"{max_pixels}", kind="invalid-image-size")
-    return fmt
+    return fmt, w, h
 
 
-def decode(data: bytes, name: str):
-    """``[3, H, W]`` float32 in [0, 1] (alpha composited onto white), or :class:`BadInput`."""
+def decode(data: bytes, name: str, max_side: int | None = None):
+    """``[3, H, W]`` float32 in [0, 1] (alpha composited onto white; shrunk to ``max_side``
+    when larger), or :class:`BadInput`."""
     from core.io import decode_image
 
     try:
-        return decode_image(data, source=name)
+        return decode_image(data, source=name, max_side=max_side)
     except ValueError as exc:
         raise BadInput(f"{exc}", kind="invalid-image") from exc

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 import time
-from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Optional
 
@@ -47,6 +46,15 @@ class Inspection:
     timings: dict[str, float]  # seconds per stage
 
 
+DECODE_FACTOR = 4  # images are decoded at most this many times the model's working size
+
+
+def _at_size(gray: np.ndarray, width: int, height: int, interp: int) -> np.ndarray:
+    if gray.shape == (height, width):
+        return gray
+    return cv2.resize(gray, (width, height), interpolation=interp)
+
+
 def encode_png(gray: np.ndarray) -> bytes:
     """An ``[H, W]`` uint8 array as PNG bytes."""
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(gray))
@@ -56,17 +64,22 @@ def encode_png(gray: np.ndarray) -> bytes:
 
 
 def inspect(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
-            settings: Settings, *, want_map: bool, want_mask: bool,
+            size: tuple[int, int], settings: Settings, *, want_map: bool, want_mask: bool,
             waited: float) -> Inspection:
-    """Inspect the image ``data`` (already checked: a complete PNG/JPEG within the limits)
-    with ``entry``'s detector; ``waited`` is the time the request queued for a slot."""
-    t0 = time.perf_counter()
-    image = decode(data, name)
-    t_decode = time.perf_counter() - t0
+    """Inspect the image ``data`` (already checked: a complete PNG/JPEG within the limits,
+    ``size = (width, height)`` from its header) with ``entry``'s detector; ``waited`` is the
+    time the request queued for a slot.
+
+    Memory stays bounded whatever the image's size: it is shrunk to at most
+    :data:`DECODE_FACTOR` times the model's working size while still 8-bit, detection runs
+    on that, and the map and mask are brought back to the input's size as 8-bit PNGs."""
+    t_load = time.perf_counter()
     det = registry.detector(entry)
+    t0 = time.perf_counter()
+    image = decode(data, name, max_side=DECODE_FACTOR * max(det.working_size))
+    t_decode = time.perf_counter() - t0
     t1 = time.perf_counter()
-    lock = entry.detect_lock if settings.serialize_per_model else nullcontext()
-    with lock:
+    with entry.gate.shared():
         t_locked = time.perf_counter()
         try:
             result = det.detect(image)
@@ -74,25 +87,27 @@ def inspect(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
             raise BadInput(f"{name}: {exc}", kind="invalid-image") from exc
         image_threshold, pixel_threshold = effective_thresholds(det)
     t2 = time.perf_counter()
-    h, w = int(image.shape[1]), int(image.shape[2])
-    amap = result.anomaly_map.cpu().numpy().astype(np.float32)
-    mask = result.mask.cpu().numpy().astype(bool)
+    w, h = size
+    amap = result.anomaly_map.cpu().numpy().astype(np.float32)  # at the decoded size
+    mask = result.mask.cpu().numpy().astype(np.uint8) * 255
     finite = amap[np.isfinite(amap)]
     vmax = float(finite.max()) if finite.size else 0.0
     map_png = None
     if want_map:
         scaled = np.nan_to_num(amap / vmax if vmax > 0 else np.zeros_like(amap), nan=0.0)
-        map_png = encode_png((np.clip(scaled, 0, 1) * 255 + 0.5).astype(np.uint8))
-    mask_png = encode_png(mask.astype(np.uint8) * 255) if want_mask else None
+        map8 = (np.clip(scaled, 0, 1) * 255 + 0.5).astype(np.uint8)
+        map_png = encode_png(_at_size(map8, w, h, cv2.INTER_LINEAR))
+    anomalous_fraction = float(mask.mean() / 255) if mask.size else 0.0
+    mask_png = encode_png(_at_size(mask, w, h, cv2.INTER_NEAREST)) if want_mask else None
     t3 = time.perf_counter()
 
     timings = {k: float(v) for k, v in result.timings.items() if math.isfinite(v)}
     timings["detect"] = timings.pop("total")
     timings["decode"] = timings.get("decode", 0.0) + t_decode
-    timings["load"] = t1 - t0 - t_decode
+    timings["load"] = t0 - t_load
     timings["wait"] = waited + (t_locked - t1)
     timings["encode"] = t3 - t2
-    timings["total"] = waited + (t3 - t0)
+    timings["total"] = waited + (t3 - t_load)
     c2w = result.cam_to_world.double()
     return Inspection(
         model_id=entry.id, product=entry.product, version=entry.version,
@@ -102,6 +117,6 @@ def inspect(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
         cam_to_world=c2w.tolist(),
         quaternion_wxyz=[float(x) for x in torch.as_tensor(result.quaternion_wxyz)],
         translation=[float(x) for x in torch.as_tensor(result.translation)],
-        anomalous_fraction=float(mask.mean()) if mask.size else 0.0, anomaly_map_max=vmax,
+        anomalous_fraction=anomalous_fraction, anomaly_map_max=vmax,
         mask_png=mask_png, anomaly_map_png=map_png,
         timings={k: round(v, 6) for k, v in timings.items()})

@@ -67,7 +67,9 @@ def submit_training(jobs: JobManager, settings: Settings, request: TrainingReque
             staged = stage_images(parse_transforms(transforms), images, tmp / "data", settings)
         if rsv is None:
             rsv = stack.enter_context(jobs.reserve(staged.product_hint or "product"))
-        n_views = validate_views(staged.root, config.size, settings.min_views)
+        n_views, width = validate_views(staged.root, settings.min_views)
+        if config.size > width:  # never train above the images' own resolution
+            config = config.with_overrides(size=width)
         target = jobs.store.upload_dir(rsv.job_id)
         target.mkdir(parents=True)
         os.replace(staged.root, target / "data")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import multiprocessing as mp
+import os
 import shutil
 import threading
 import time
@@ -298,6 +299,12 @@ class JobManager:
                     and (product is None or r.product == product)]
         return sorted(recs, key=lambda r: (r.created, r.id), reverse=True)
 
+    def status_of(self, job_id: str) -> Optional[str]:
+        """The job's status, ``None`` when there is no such record."""
+        with self._lock:
+            rec = self._records.get(job_id)
+            return rec.status if rec is not None else None
+
     def counts(self) -> dict[str, int]:
         with self._lock:
             out = {s: 0 for s in JOB_STATUSES}
@@ -481,7 +488,8 @@ class JobManager:
                 self._cleanup_upload(jid)
 
     def _start_worker(self, rec: JobRecord) -> None:
-        spec = {"job_id": rec.id, "data_dir": str(self.store.upload_dir(rec.id) / "data"),
+        spec = {"job_id": rec.id, "parent_pid": os.getpid(),
+                "data_dir": str(self.store.upload_dir(rec.id) / "data"),
                 "model_path": str(self.settings.model_dir / rec.model_id),
                 "config": rec.train_config, "device": self.settings.device,
                 "threads": self.settings.train_threads,

@@ -12,8 +12,8 @@ Threshold changes (``PATCH /models/{id}``) are kept in ``model.json`` under ``ov
 ``Detector.set_thresholds(**overrides)`` each time it is loaded.
 
 Concurrency: the registry's own state sits behind a lock; each model has a load lock (one
-load however many first requests arrive at once) and, when ``serialize_per_model`` is on, a
-detection lock, so that detections and threshold changes on one model never overlap.
+load however many first requests arrive at once) and a :class:`ModelGate` that detections
+share and a threshold change takes alone (``serialize_per_model``: one detection at a time).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import re
 import shutil
 import threading
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -37,6 +38,43 @@ ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 OVERRIDE_KEYS = ("image_threshold", "pixel_threshold", "sensitivity")
 
 
+class ModelGate:
+    """Detections on one model share it (at most ``readers`` at once; ``None``: no limit);
+    a threshold change takes it alone, so it never lands in the middle of a detection."""
+
+    def __init__(self, readers: int | None = None):
+        self.readers = readers
+        self._active = 0
+        self._writing = False
+        self._cond = threading.Condition()
+
+    @contextmanager
+    def shared(self):
+        with self._cond:
+            self._cond.wait_for(lambda: not self._writing and (
+                self.readers is None or self._active < self.readers))
+            self._active += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._active -= 1
+                self._cond.notify_all()
+
+    @contextmanager
+    def exclusive(self):
+        with self._cond:
+            self._cond.wait_for(lambda: not self._writing)
+            self._writing = True  # no new detection starts from here on
+            self._cond.wait_for(lambda: self._active == 0)
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._writing = False
+                self._cond.notify_all()
+
+
 @dataclass
 class ModelEntry:
     id: str
@@ -46,7 +84,7 @@ class ModelEntry:
     detector: Any = None
     load_error: Optional[str] = None
     load_lock: threading.Lock = field(default_factory=threading.Lock)
-    detect_lock: threading.Lock = field(default_factory=threading.Lock)
+    gate: ModelGate = field(default_factory=ModelGate)
 
     @property
     def product(self) -> str:
@@ -70,9 +108,10 @@ class ModelEntry:
 
 
 class ModelRegistry:
-    def __init__(self, root: Path, device: str = "cpu"):
+    def __init__(self, root: Path, device: str = "cpu", serialize_per_model: bool = True):
         self.root = Path(root)
         self.device = device
+        self.serialize_per_model = serialize_per_model
         self._lock = threading.RLock()
         self._entries: dict[str, ModelEntry] = {}
 
@@ -103,10 +142,14 @@ class ModelRegistry:
             for name in ("cloud.ply", "views.json"):
                 if not (d / name).is_file():
                     raise ValueError(f"{name} is missing")
-            return ModelEntry(d.name, d, meta)
+            return ModelEntry(d.name, d, meta, gate=self._gate())
         except (OSError, ValueError) as exc:
             log.warning("model %s is unusable: %s", d.name, exc)
-            return ModelEntry(d.name, d, {}, error=f"unreadable model directory: {exc}")
+            return ModelEntry(d.name, d, {}, error=f"unreadable model directory: {exc}",
+                              gate=self._gate())
+
+    def _gate(self) -> ModelGate:
+        return ModelGate(1 if self.serialize_per_model else None)
 
     def add(self, model_id: str) -> ModelEntry:
         d = self.root / model_id
@@ -154,6 +197,18 @@ class ModelRegistry:
     def loaded_count(self) -> int:
         with self._lock:
             return sum(1 for e in self._entries.values() if e.detector is not None)
+
+    def quarantine(self, model_id: str, dest: Path, reason: str) -> Path:
+        """Take a model out of the store: its directory moves under ``dest``."""
+        with self._lock:
+            entry = self._entries.pop(model_id, None)
+        if entry is None:
+            raise _not_found(model_id)
+        dest.mkdir(parents=True, exist_ok=True)
+        target = dest / f"{model_id}-{uuid.uuid4().hex[:8]}"
+        shutil.move(str(entry.path), target)
+        log.warning("model %s quarantined to %s: %s", model_id, target, reason)
+        return target
 
     def delete(self, model_id: str) -> None:
         with self._lock:
@@ -209,7 +264,7 @@ class ModelRegistry:
             else:
                 overrides[k] = float(v)
         cleared = any(v is None for v in changes.values())
-        with entry.detect_lock, entry.load_lock:
+        with entry.gate.exclusive(), entry.load_lock:
             self._check_registered(entry)
             if not entry.error:
                 det = entry.detector

@@ -28,12 +28,14 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from core.io.images import IMAGE_EXTS
-from core.io.transforms import frame_key
+from core.io.jsonio import parse_json
+from core.io.transforms import frame_key, relative_path
 
 from ..settings import Settings
 from .errors import BadInput, DomainError, TooLarge, UnsupportedMedia
 from .images import check_image
 
+ZIP_METHODS = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED)  # bounded-memory decompression
 ARCHIVE_SUFFIXES = (".tar.gz", ".tar.bz2", ".tar.xz", ".tgz", ".tbz2", ".txz", ".tar", ".zip")
 _PRODUCT_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -55,21 +57,17 @@ def product_from_name(name: str | None) -> str | None:
 
 # --- images + transforms ------------------------------------------------------------------
 def _safe_rel(path: str, what: str) -> PurePosixPath:
-    p = path.replace("\\", "/").strip()
-    while p.startswith("./"):
-        p = p[2:]
-    rel = PurePosixPath(p)
-    if not p or rel.is_absolute() or ".." in rel.parts or re.match(r"^[A-Za-z]:", p):
-        raise BadInput(f"{what}: file_path {path!r} must be a relative path inside the "
-                        f"dataset", kind="invalid-poses")
-    return rel
+    try:
+        return relative_path(path)
+    except ValueError as exc:
+        raise BadInput(f"{what}: {exc}", kind="invalid-poses") from None
 
 
 def parse_transforms(raw: bytes | str) -> dict:
     try:
-        meta = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BadInput(f"transforms: not valid JSON ({exc})", kind="invalid-poses") from exc
+        meta = parse_json(raw)
+    except ValueError as exc:
+        raise BadInput(f"transforms: {exc}", kind="invalid-poses") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
         raise BadInput("transforms: expected a JSON object with camera_angle_x and a "
                         "'frames' list (NeRF/MAD transforms format)", kind="invalid-poses")
@@ -77,6 +75,7 @@ def parse_transforms(raw: bytes | str) -> dict:
         if not isinstance(fr, dict) or not isinstance(fr.get("file_path"), str):
             raise BadInput(f"transforms: frame {i} has no file_path string",
                             kind="invalid-poses")
+        _safe_rel(fr["file_path"], f"transforms: frame {i}")
     return meta
 
 
@@ -176,6 +175,14 @@ class _Budget:
         if self.files_left < 0:
             raise TooLarge("archive holds more files than the limit", kind="archive-too-large")
 
+    def declared(self, name: str, size: int) -> None:
+        """Refuse a member whose declared size alone would break the budget, before any
+        of it is unpacked."""
+        if size > self.bytes_left:
+            raise TooLarge(f"archive member {name!r} declares {size} bytes; the archive may "
+                           f"unpack to at most {self.limit // (1024 * 1024)} MiB",
+                           kind="archive-too-large")
+
     def take(self, n: int) -> None:
         self.bytes_left -= n
         if self.bytes_left < 0:
@@ -217,8 +224,14 @@ def extract_archive(fileobj, filename: str | None, dest: Path, settings: Setting
                     if mode and mode != 0o100000:  # symlinks and other non-regular files
                         raise BadInput(f"archive: member {info.filename!r} is not a regular "
                                         f"file", kind="invalid-archive")
+                    if info.compress_type not in ZIP_METHODS:
+                        # bzip2 and LZMA members are unpacked without a cap on memory
+                        raise UnsupportedMedia(f"archive: member {info.filename!r} uses "
+                                               f"compression method {info.compress_type}; "
+                                               f"send a zip with stored or deflated members, "
+                                               f"or a tar")
                     budget.file(info.filename)
-                    budget.take(0)
+                    budget.declared(info.filename, info.file_size)
                     with zf.open(info) as src:
                         _copy(src, out / rel, budget)
         else:
@@ -232,6 +245,7 @@ def extract_archive(fileobj, filename: str | None, dest: Path, settings: Setting
                                         f"file (links and devices are refused)",
                                         kind="invalid-archive")
                     budget.file(member.name)
+                    budget.declared(member.name, member.size)
                     src = tf.extractfile(member)
                     if src is None:
                         continue
@@ -283,11 +297,16 @@ def find_dataset(top: Path, max_depth: int = 4) -> Path | None:
 
 
 # --- validation ---------------------------------------------------------------------------
-def validate_views(root: Path, size: int, min_views: int) -> int:
-    """Read the staged folder as the worker will; 422 on any problem. Returns the number
-    of views."""
-    from core.io import DatasetError, load_train_views
+VALIDATION_WIDTH = 64  # views are checked at this width: the checks hold, the memory stays small
 
+
+def validate_views(root: Path, min_views: int) -> tuple[int, int]:
+    """Read the staged folder as the worker will (at :data:`VALIDATION_WIDTH`, so that a
+    small upload cannot cost gigabytes); :class:`BadInput` on any problem. Returns the
+    number of views and the width of the images as uploaded."""
+    from core.io import DatasetError, load_train_views, read_image
+
+    size = VALIDATION_WIDTH
     try:
         views = load_train_views(root, size)
     except DatasetError as exc:
@@ -299,10 +318,14 @@ def validate_views(root: Path, size: int, min_views: int) -> int:
     for v in views[1:]:
         if v.image.shape != first.image.shape:
             raise BadInput(f"images differ in shape: {v.name} is {_shape(v)} and "
-                            f"{first.name} is {_shape(first)} at the working width {size}; "
+                            f"{first.name} is {_shape(first)} at the width {size}; "
                             f"every view must have the same aspect ratio",
                             kind="invalid-image-size")
-    return len(views)
+    try:
+        width = int(read_image(root / first.name).shape[2])
+    except DatasetError as exc:
+        raise BadInput(_relative(str(exc), root), kind="invalid-dataset") from exc
+    return len(views), width
 
 
 def _shape(v) -> str:

@@ -14,7 +14,9 @@ other jobs in a broken state.
 
 from __future__ import annotations
 
+import os
 import signal
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -58,9 +60,28 @@ class Done:
     summary: Summary = field(default_factory=Summary)
 
 
+PARENT_POLL_S = 0.5  # how often the worker checks that its parent is alive
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Exit at once (no model written) when the server that started this worker is gone:
+    a thread polls the parent's pid, which changes when the parent dies (``kill -9``
+    included) and the worker is re-parented."""
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(70)  # the parent is gone: nobody will read the result
+            time.sleep(PARENT_POLL_S)
+
+    if os.getppid() != parent_pid:
+        os._exit(70)
+    threading.Thread(target=watch, name="splatpose-parent-watch", daemon=True).start()
+
+
 def train_job(spec: dict, conn, cancel_flag) -> None:
     """Entry point of the worker process (module level so that *spawn* can import it)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    _die_with_parent(int(spec["parent_pid"]))
 
     def send(msg) -> None:
         try:
@@ -124,6 +145,8 @@ def _run(spec: dict, send, should_stop):
         return "cancelled", "cancelled before the model was saved", Summary()
 
     send(Stage("saving"))
+    if os.getppid() != int(spec["parent_pid"]):  # never write a model nobody waits for
+        return "failed", "the service that started the job is gone", Summary()
     model.metadata.update(spec["metadata"])
     model.save(spec["model_path"])
     t = model.metadata.get("training", {})

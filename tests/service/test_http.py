@@ -4,7 +4,6 @@ tiny synthetic class: 32 px, 30 iterations)."""
 from __future__ import annotations
 
 import asyncio
-import base64
 import io
 import json
 import shutil
@@ -18,102 +17,25 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from service.main import create_app
 from service.openapi import PATH as OPENAPI_PATH
-from service.settings import Settings
-
-TRAIN = {"size": "32", "iterations": "30", "max_gaussians": "1000"}
-
-
-# --- helpers ------------------------------------------------------------------------------
-def settings(root: Path, **kw) -> Settings:
-    base = dict(model_dir=root / "models", job_dir=root / "jobs", preload=False,
-                train_threads=1, cancel_grace_s=20.0)
-    base.update(kw)
-    return Settings(**base)
-
-
-def client(root: Path, **kw) -> TestClient:
-    return TestClient(create_app(settings(root, **kw)))
-
-
-def is_problem(r: httpx.Response, status: int) -> dict:
-    assert r.status_code == status, r.text
-    assert r.headers["content-type"].startswith("application/problem+json"), r.headers
-    assert r.headers.get("x-request-id")
-    body = r.json()
-    assert body["status"] == status and body["detail"] and body["title"], body
-    assert body["request_id"] == r.headers["x-request-id"]
-    return body
-
-
-def image_parts(cls: Path, names: list[str] | None = None) -> list:
-    paths = sorted((cls / "train" / "good").glob("*.png"))
-    return [("images", (p.name, p.read_bytes(), "image/png")) for p in paths
-            if names is None or p.name in names]
-
-
-def transforms_part(meta: dict | bytes) -> tuple:
-    raw = meta if isinstance(meta, bytes) else json.dumps(meta).encode()
-    return ("transforms", ("transforms.json", raw, "application/json"))
-
-
-def upload(c: TestClient, cls: Path, product: str | None = "gear", views: int | None = None,
-           transforms_as_text: bool = False, **extra):
-    """POST /models with the class's training images and poses (the first ``views``)."""
-    data = {**TRAIN, **({"product": product} if product else {}), **extra}
-    meta = json.loads((cls / "transforms.json").read_text())
-    meta["frames"] = meta["frames"][:views]
-    names = [Path(f["file_path"]).name for f in meta["frames"]]
-    files = image_parts(cls, names)
-    if transforms_as_text:
-        data["transforms"] = json.dumps(meta)
-    else:
-        files.append(transforms_part(meta))
-    return c.post("/models", files=files, data=data)
-
-
-def wait_job(c: TestClient, job_id: str, timeout: float = 120.0, until=None) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job = c.get(f"/jobs/{job_id}").json()
-        if (until or (lambda j: j["status"] not in ("pending", "running")))(job):
-            return job
-        time.sleep(0.2)
-    raise AssertionError(f"job {job_id} did not finish: {job}")
-
-
-def zip_bytes(folder: Path, top: str | None = None) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as zf:
-        for p in sorted(folder.rglob("*")):
-            if p.is_file():
-                zf.write(p, f"{top or folder.name}/{p.relative_to(folder).as_posix()}")
-    return buf.getvalue()
-
-
-def png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img)
-    assert ok
-    return buf.tobytes()
-
-
-def decode_png(b64: str) -> np.ndarray:
-    return cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_UNCHANGED)
+from tests.service.helpers import (
+    TRAIN,
+    client,
+    decode_png,
+    image_parts,
+    is_problem,
+    png,
+    settings,
+    transforms_part,
+    upload,
+    wait_job,
+    zip_bytes,
+)
 
 
 # --- fixtures -----------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def synth_class(tmp_path_factory) -> Path:
-    from core.synth import SynthConfig, generate_class
-
-    out = tmp_path_factory.mktemp("synth")
-    return generate_class(out, 0, seed=0,
-                          config=SynthConfig.cpu(size=32, train_views=24, test_per_type=1))
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, synth_class) -> dict:
     """One model trained through the API; the app is shut down afterwards, so each test

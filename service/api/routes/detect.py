@@ -2,16 +2,17 @@
 
 Detections run off the event loop (``asyncio.to_thread``), at most
 ``detect_concurrency`` at once (a semaphore; a request that waits longer than
-``detect_wait_s`` for a slot gets a 503 with ``Retry-After``). With
-``serialize_per_model`` (the default) detections on one model also take that model's lock,
-so a detector never runs two queries at once and a threshold change never lands in the
-middle of one; detections on different models run side by side.
+``detect_wait_s`` for a slot gets a 503 with ``Retry-After``: the expected wait from the
+queue ahead and the recent time per detection). Detections share their model's gate, which
+a threshold change takes alone, so a change never lands in the middle of one; with
+``serialize_per_model`` a model runs one detection at a time.
 """
 
 from __future__ import annotations
 
 import asyncio
 import base64
+import math
 import time
 from typing import Optional
 
@@ -21,8 +22,10 @@ from starlette.datastructures import UploadFile
 from ...domain.errors import Busy
 from ...domain.images import check_image
 from ...domain.inspection import Inspection, inspect
+from ...domain.load import DetectionLoad
 from ...domain.registry import ModelEntry, ModelRegistry
 from ...settings import Settings
+from ..auth import DETECT
 from ..deps import (
     MetricsDep,
     RegistryDep,
@@ -36,13 +39,16 @@ from ..deps import (
 from ..errors import bad_input, responses, unsupported
 from ..schemas import Detection, Pose
 
-router = APIRouter(tags=["detect"])
+router = APIRouter(tags=["detect"], dependencies=[DETECT], responses=responses(401, 403))
 IMAGE_TYPES = ("image/png", "image/jpeg", "application/octet-stream")
 
 
 def _body(with_model: bool) -> dict:
     props = {"image": {"type": "string", "format": "binary",
-                       "description": "the image to inspect, PNG or JPEG, any size"},
+                       "description": ("the image to inspect: PNG or JPEG, at least 16 px per "
+                                      "side (`SPLATPOSE_MIN_IMAGE_SIDE`), at most "
+                                      "`SPLATPOSE_MAX_IMAGE_PIXELS` pixels, with the aspect "
+                                      "of the model's views")},
              "include_map": {"type": "boolean", "default": True},
              "include_mask": {"type": "boolean", "default": True}}
     required = ["image"]
@@ -137,9 +143,9 @@ async def _read_image(request: Request, settings: Settings, allow_model: bool
                           f"{mt or 'no content type'}")
     if not data:
         raise bad_input("the image is empty", kind="invalid-image")
-    check_image(data, name, min_side=settings.min_image_side,
-                max_pixels=settings.max_image_pixels)
-    fields["_name"] = name
+    _, width, height = check_image(data, name, min_side=settings.min_image_side,
+                                   max_pixels=settings.max_image_pixels)
+    fields["_name"], fields["_size"] = name, (width, height)
     return data, fields
 
 
@@ -151,20 +157,32 @@ async def _detect(request: Request, response: Response, entry: ModelEntry, data:
     want_mask = include_mask if include_mask is not None else \
         parse_bool("include_mask", fields.get("include_mask"), True)
     slots: asyncio.Semaphore = request.app.state.detect_slots
+    load: DetectionLoad = request.app.state.detect_load
     start = time.perf_counter()
+    load.queued()
     try:
         await asyncio.wait_for(slots.acquire(), timeout=settings.detect_wait_s)
     except (asyncio.TimeoutError, TimeoutError):
+        load.gave_up()
+        wait = max(1, math.ceil(load.expected_wait()))
         raise Busy(f"all {settings.detect_concurrency} detection slots stayed busy for "
-                   f"{settings.detect_wait_s:g} s; try again", retry_after_s=2) from None
+                   f"{settings.detect_wait_s:g} s; a slot is expected in about {wait} s",
+                   retry_after_s=wait) from None
+    except BaseException:  # the client went away while waiting
+        load.gave_up()
+        raise
+    load.started()
     loop = asyncio.get_running_loop()
 
     def work() -> Inspection:
+        began, seconds = time.perf_counter(), None
         try:
-            return inspect(entry, registry, data, fields["_name"], settings,
-                           want_map=want_map, want_mask=want_mask,
-                           waited=time.perf_counter() - start)
+            out = inspect(entry, registry, data, fields["_name"], fields["_size"], settings,
+                          want_map=want_map, want_mask=want_mask, waited=began - start)
+            seconds = time.perf_counter() - began
+            return out
         finally:  # released when the work ends, even if the client has gone
+            load.finished(seconds)
             loop.call_soon_threadsafe(slots.release)
 
     out = await asyncio.to_thread(work)

@@ -6,11 +6,13 @@ from typing import Optional
 
 from fastapi import APIRouter, Query, Response
 
+from ..auth import MANAGE
 from ..deps import JobsDep
 from ..errors import responses
 from ..schemas import Job, JobList, JobStatus
 
-router = APIRouter(prefix="/jobs", tags=["jobs"])
+router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[MANAGE],
+                   responses=responses(401, 403))
 
 
 @router.get("", response_model=JobList, summary="List training jobs (newest first)",

@@ -14,6 +14,7 @@ from core.io.jsonio import json_number
 from ...domain.errors import NotFound
 from ...domain.intake import TrainingRequest, submit_training
 from ...domain.registry import ModelEntry, ModelRegistry
+from ..auth import DETECT, MANAGE
 from ..deps import (
     JobsDep,
     RegistryDep,
@@ -35,7 +36,7 @@ from ..schemas import (
     TrainingOptions,
 )
 
-router = APIRouter(prefix="/models", tags=["models"])
+router = APIRouter(prefix="/models", tags=["models"], responses=responses(401, 403))
 
 OPTION_FIELDS = ("product", "preset", "size", "iterations", "max_gaussians", "seed")
 _option_props = {
@@ -94,7 +95,7 @@ def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
                  job_id=meta.get("job_id"))
 
 
-@router.post("", status_code=202, response_model=Job,
+@router.post("", status_code=202, response_model=Job, dependencies=[MANAGE],
              summary="Create a product model from posed defect-free views",
              description="Validates the upload, then queues a training job and answers "
                          "`202` with the job and a `Location` header to poll. Training runs "
@@ -161,7 +162,7 @@ async def _create(form, settings, jobs):
                                    transforms=raw_transforms, images=uploads)
 
 
-@router.get("", response_model=ModelList, summary="List product models",
+@router.get("", response_model=ModelList, summary="List product models", dependencies=[DETECT],
             responses=responses(422))
 async def list_models(registry: RegistryDep,
                       product: Optional[str] = Query(None, description="only this product")
@@ -169,19 +170,19 @@ async def list_models(registry: RegistryDep,
     return ModelList(models=[model_view(e, registry) for e in registry.list(product)])
 
 
-@router.get("/{model_id}", response_model=Model, summary="A product model",
+@router.get("/{model_id}", response_model=Model, summary="A product model", dependencies=[DETECT],
             responses=responses(404, 422))
 async def get_model(model_id: str, registry: RegistryDep) -> Model:
     return model_view(registry.get(model_id), registry)
 
 
-@router.patch("/{model_id}", response_model=Model,
+@router.patch("/{model_id}", response_model=Model, dependencies=[MANAGE],
               summary="Change a model's thresholds or sensitivity (no retraining)",
               description="`image_threshold` and `pixel_threshold` replace the calibrated "
                           "values; `sensitivity` (0..1) is passed to the detector's "
                           "`set_thresholds`. `null` goes back to the calibration. Persisted "
                           "in the model's `model.json`.",
-              responses=responses(404, 409, 415, 422))
+              responses=responses(400, 404, 409, 415, 422))
 async def patch_model(model_id: str, body: ModelPatch, registry: RegistryDep,
                       _: None = Depends(require_json)) -> Model:
     entry = registry.get(model_id)
@@ -194,6 +195,7 @@ async def patch_model(model_id: str, body: ModelPatch, registry: RegistryDep,
 
 
 @router.delete("/{model_id}", status_code=204, summary="Delete a product model",
+               dependencies=[MANAGE],
                responses=responses(404, 422), response_class=Response)
 async def delete_model(model_id: str, registry: RegistryDep) -> Response:
     await asyncio.to_thread(registry.delete, model_id)
@@ -201,6 +203,7 @@ async def delete_model(model_id: str, registry: RegistryDep) -> Response:
 
 
 @router.get("/{model_id}/cloud.ply", summary="The model's Gaussian cloud (3DGS .ply)",
+            dependencies=[MANAGE],
             description="Standard 3DGS layout (x, y, z, f_dc_0..2, opacity, scale_0..2, "
                         "rot_0..3), readable by common splat viewers.",
             response_class=Response,

@@ -155,10 +155,9 @@ def test_lego_splits(lego_dir):
 def test_lego_test_split_with_true_poses(lego_dir, tmp_path):
     meta = json.loads((lego_dir / "transforms_test.json").read_text())
     assert len(meta["frames"]) == 200
-    # a 20-frame subset, its file_path values absolute (without extension)
-    meta["frames"] = meta["frames"][::10]
-    for fr in meta["frames"]:
-        fr["file_path"] = str(lego_dir / fr["file_path"])
+    meta["frames"] = meta["frames"][::10]  # a 20-frame subset
+    shutil.copytree(lego_dir / "test", tmp_path / "test",
+                    ignore=lambda d, names: [n for n in names if "depth" in n or "normal" in n])
     (tmp_path / "transforms_test.json").write_text(json.dumps(meta))
     test = load_nerf_test(tmp_path, 32)
     assert len(test) == 20 and all(t.camera is not None and t.label == 0 for t in test)
@@ -167,6 +166,11 @@ def test_lego_test_split_with_true_poses(lego_dir, tmp_path):
     cam = Camera.from_nerf(meta["frames"][1]["transform_matrix"], meta["camera_angle_x"],
                            400, 400).scaled(32)
     assert torch.equal(test[1].camera.world_to_cam, cam.world_to_cam)
+    # a file_path outside the folder (absolute, or through ..) is refused, naming the file
+    meta["frames"][0]["file_path"] = str(lego_dir / "test" / "r_0")
+    (tmp_path / "transforms_test.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=r"transforms_test\.json: frame 0: .*relative path"):
+        load_nerf_test(tmp_path, 32)
 
 
 def test_nerf_layout_of_a_generated_class(generated, tmp_path):
