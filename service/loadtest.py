@@ -82,3 +82,42 @@ def load_round(url: str, model_id: str, image: bytes, *, clients: int, seconds: 
             "status_counts": dict(sorted(codes.items())),
             "rss_start_mb": None if rss_start is None else round(rss_start, 1),
             "rss_end_mb": None if pid is None else round(rss_mb(pid) or 0.0, 1)}
+
+
+def peak_mb(pid: int) -> float | None:
+    """The peak resident memory of ``pid`` since its mark was last reset (Linux VmHWM)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def reset_peak(pid: int) -> bool:
+    """Reset the kernel's peak-RSS mark of ``pid`` (``5`` to /proc/PID/clear_refs)."""
+    try:
+        with open(f"/proc/{pid}/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def request_peaks(url: str, pid: int, requests: dict[str, dict]) -> dict[str, dict]:
+    """For each named request (``httpx.Client.request`` keyword arguments), the server's
+    status code and its peak RSS while answering it (the mark reset before each)."""
+    check_loopback(url)
+    out = {}
+    with httpx.Client(base_url=url, timeout=600) as http:
+        for name, kwargs in requests.items():
+            time.sleep(0.5)  # let the previous request's memory settle
+            reset_peak(pid)
+            start = rss_mb(pid)
+            r = http.request(**kwargs)
+            time.sleep(0.5)  # work that outlives the answer (a staged upload's cleanup)
+            out[name] = {"status": r.status_code, "rss_before_mb": round(start or 0, 1),
+                         "peak_mb": round(peak_mb(pid) or 0, 1)}
+    return out

@@ -42,7 +42,8 @@ class Settings(BaseSettings):
     detect_wait_s: float = Field(30.0, gt=0,
                                  description="longest wait for a detection slot before 503")
     serialize_per_model: bool = Field(
-        True, description="run detections on one model one at a time (a lock per model)")
+        False, description="run detections on one model one at a time (off: up to "
+                           "detect_concurrency at once, which doubled throughput on 2 cores)")
     queue_size: int = Field(4, ge=0, description="training jobs waiting beyond those running")
     train_workers: int = Field(1, ge=1, description="training processes running at once")
     train_threads: int = Field(default_factory=_default_train_threads, ge=1,

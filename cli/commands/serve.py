@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
             "serving on %s without API keys: anyone who reaches this port can create, "
             "change and delete models; set SPLATPOSE_MANAGE_KEYS (and SPLATPOSE_DETECT_KEYS)",
             settings.host)
+    _bound_malloc_arenas()
     app = create_app(settings)
     uvicorn.run(app, host=settings.host, port=settings.port,
                 log_level=settings.log_level.lower(), timeout_graceful_shutdown=20)
@@ -58,3 +59,19 @@ def _loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def _bound_malloc_arenas(arenas: int = 2) -> None:
+    """glibc gives each thread that allocates its own malloc arena, and freed memory stays
+    in them: with detections on worker threads the server's resident memory crept up run
+    after run. Two arenas (``M_ARENA_MAX``) keep it flat; elsewhere this does nothing."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        if libc is not None and hasattr(libc, "mallopt"):
+            libc.mallopt(-8, arenas)  # M_ARENA_MAX
+    except OSError:
+        pass

@@ -54,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(meta, indent=2))
     else:
         t = meta["training"]
+        for w in t.get("warnings", []):
+            sys.stderr.write(f"warning: {w}\n")
         print(f"wrote {args.out}: {t['gaussians']} Gaussians, held-out PSNR "
               f"{t['holdout_psnr']:.2f} dB, SSIM {t['holdout_ssim']:.4f}, {t['seconds']:.0f} s")
     return 0

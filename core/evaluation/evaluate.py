@@ -11,7 +11,7 @@ import torch
 
 from ..geometry.se3 import pose_errors
 from ..io.views import TestItem
-from .metrics import aupro, f1_at_threshold, image_auroc, pixel_auroc
+from .metrics import aupro, image_auroc, pixel_auroc
 
 SUCCESS_ROTATION_RAD = 0.05
 SUCCESS_TRANSLATION = 0.05
@@ -69,15 +69,33 @@ def evaluate_pose(detector, items: list[TestItem],
     }
 
 
+def verdict_rates(verdicts: list[str], labels: list[int]) -> dict:
+    """Figures of the labels a detector gave (``normal`` / ``anomalous`` / ``uncertain``)
+    against the truth (1 defective): F1 of "anomalous", the false-alarm rate (good images
+    called anomalous), the recall (defective images called anomalous) and the uncertain
+    rate (of all images; an uncertain image counts as neither alarm nor detection)."""
+    good = [v for v, y in zip(verdicts, labels) if y == 0]
+    bad = [v for v, y in zip(verdicts, labels) if y == 1]
+    tp = sum(v == "anomalous" for v in bad)
+    fp = sum(v == "anomalous" for v in good)
+    fn = len(bad) - tp
+    out = {"image_f1_at_threshold": 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else float("nan"),
+           "false_alarm_rate": fp / len(good) if good else float("nan"),
+           "recall": tp / len(bad) if bad else float("nan"),
+           "uncertain_rate": sum(v == "uncertain" for v in verdicts) / max(len(verdicts), 1)}
+    return out
+
+
 def evaluate_detection(detector, items: list[TestItem],
                        log: Callable[[str], None] | None = None,
                        keep: Callable[[TestItem, object], None] | None = None,
                        baseline: bool = False) -> dict:
-    """Detect every item; image AUROC, pixel AUROC, AUPRO, F1 at the calibrated threshold,
+    """Detect every item; image AUROC, pixel AUROC, AUPRO and, from the labels the line
+    would act on (:func:`verdict_rates`), F1, false-alarm rate, recall and uncertain rate,
     overall and per defect type (each type against the good images; ``images`` counts
     both, ``good_images`` and ``defective_images`` each). ``baseline``: the
     no-pose baseline instead (each query against its most similar training image)."""
-    scores, labels, maps, masks, types, secs = [], [], [], [], [], []
+    scores, labels, maps, masks, types, secs, verdicts = [], [], [], [], [], [], []
     for k, it in enumerate(items):
         t0 = time.perf_counter()
         if baseline:
@@ -86,6 +104,7 @@ def evaluate_detection(detector, items: list[TestItem],
         else:
             res = detector.detect(it.image)
             score, amap, verdict = res.score, res.anomaly_map, f" ({res.label})"
+            verdicts.append(res.label)
             if keep:
                 keep(it, res)
         secs.append(time.perf_counter() - t0)
@@ -93,7 +112,7 @@ def evaluate_detection(detector, items: list[TestItem],
         maps.append(amap.numpy()), masks.append(it.mask[0].numpy())
         if log:
             log(f"{k + 1}/{len(items)} {it.name}: score {score:.4g}{verdict}, {secs[-1]:.2f} s")
-    thr = detector.effective_thresholds()[0] if detector.calibrated and not baseline else None
+    decided = detector.calibrated and not baseline
 
     def block(idx: list[int]) -> dict:
         s = [scores[i] for i in idx]
@@ -102,8 +121,8 @@ def evaluate_detection(detector, items: list[TestItem],
                "defective_images": sum(lab), "image_auroc": image_auroc(s, lab),
                "pixel_auroc": pixel_auroc([maps[i] for i in idx], [masks[i] for i in idx]),
                "aupro": aupro([maps[i] for i in idx], [masks[i] for i in idx])}
-        if thr is not None:
-            out["image_f1_at_threshold"] = f1_at_threshold(s, lab, thr)
+        if decided:
+            out.update(verdict_rates([verdicts[i] for i in idx], lab))
         return out
 
     good = [i for i, t in enumerate(types) if labels[i] == 0]

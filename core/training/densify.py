@@ -29,6 +29,9 @@ class DensifyConfig:
     grad_threshold: float = 2e-4  # mean view-space (NDC) positional gradient
     percent_dense: float = 0.01  # clone below, split above this share of the scene extent
     reset_every: int = 3000  # opacity reset period
+    # no reset this close to the end of training: the cloud needs these steps to regain
+    # its opacities (a reset at the last step once saved a 15 dB model from a 28 dB run)
+    reset_recovery: int = 500
     prune_opacity: float = 0.005
     max_screen_fraction: float = 0.15  # prune after the first reset: radius > 15% of the image
     max_world_fraction: float = 0.1  # ... or larger than this share of the extent
@@ -38,9 +41,11 @@ class DensifyConfig:
 class DensifyStrategy:
     """Clone, split and prune Gaussians from accumulated screen-space gradients."""
 
-    def __init__(self, config: DensifyConfig, scene_extent: float):
+    def __init__(self, config: DensifyConfig, scene_extent: float,
+                 iterations: int | None = None):
         self.config = config
         self.extent = scene_extent
+        self.iterations = iterations  # the run's length (None: unknown, reset on schedule)
         self.grad_sum: Tensor | None = None  # [N]
         self.count: Tensor | None = None  # [N]
         self.max_radii: Tensor | None = None  # [N]
@@ -76,7 +81,8 @@ class DensifyStrategy:
         if step > cfg.start and step % cfg.every == 0:
             self._densify(params, optimizer, prune_large=step > cfg.reset_every)
             self._reset_stats(params["means"].shape[0], params["means"].device)
-        if step % cfg.reset_every == 0:
+        if step % cfg.reset_every == 0 and (
+                self.iterations is None or step + cfg.reset_recovery <= self.iterations):
             self._reset_opacity(params, optimizer)
 
     # --- the three operations ------------------------------------------------------------

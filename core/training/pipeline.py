@@ -3,6 +3,7 @@ training time, in order. The service's training jobs and ``splatpose train`` cal
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from datetime import datetime, timezone
@@ -15,6 +16,27 @@ from ..io.model_dir import ProductModel, software_versions
 from ..io.views import View
 from .config import TrainConfig
 from .train import TrainingCancelled, TrainProgress, train_cloud
+
+PSNR_FLOOR_DB = 20.0  # a held-out PSNR below this: the model does not explain its views
+PSNR_DROP_DB = 3.0  # the final held-out PSNR this far below the best seen during training
+
+
+def quality_warnings(result) -> list[str]:
+    """What is wrong with a trained cloud that still trained (``[]``: nothing): a final
+    held-out PSNR far below the best the run reached, or below a floor."""
+    final = result.holdout_psnr
+    if final is None or not math.isfinite(final):
+        return []
+    seen = [h["holdout_psnr"] for h in result.history
+            if h.get("holdout_psnr") is not None and math.isfinite(h["holdout_psnr"])]
+    out = []
+    if seen and final < max(seen) - PSNR_DROP_DB:
+        out.append(f"the final held-out PSNR {final:.1f} dB is {max(seen) - final:.1f} dB "
+                   f"below the best of the run ({max(seen):.1f} dB)")
+    if final < PSNR_FLOOR_DB:
+        out.append(f"held-out PSNR {final:.1f} dB is below {PSNR_FLOOR_DB:g} dB: the model "
+                   f"does not explain its views; detections will not be reliable")
+    return out
 
 
 def build_model(views: list[View], config: TrainConfig | None = None, *,
@@ -43,6 +65,7 @@ def build_model(views: list[View], config: TrainConfig | None = None, *,
             "densify_added": result.added,
             "densify_pruned": result.pruned,
             "history": result.history,
+            "warnings": quality_warnings(result),
         },
     }
     model = ProductModel(cloud, result.train_views, result.holdout_views, meta)

@@ -138,7 +138,7 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
     optimizer = torch.optim.Adam([{"params": [params[k]], "lr": lr, "name": k}
                                   for k, lr in lrs.items()], eps=1e-15)
     decay = (config.lr_means_final / config.lr_means) ** (1 / max(config.iterations, 1))
-    strategy = DensifyStrategy(config.densify, extent)
+    strategy = DensifyStrategy(config.densify, extent, config.iterations)
     cams = [v.camera.to(device) for v in train_views]
     images = [v.image.to(device) for v in train_views]
 

@@ -117,6 +117,9 @@ class Model(BaseModel):
     size: Optional[int] = Field(None, description="working resolution (width, pixels)")
     thresholds: Thresholds
     job_id: Optional[str] = None
+    warnings: list[str] = Field(default_factory=list,
+                                description="what is wrong with the trained model (a held-out "
+                                            "PSNR far below the run's best, or below a floor)")
 
 
 class ModelList(BaseModel):

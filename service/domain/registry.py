@@ -108,7 +108,7 @@ class ModelEntry:
 
 
 class ModelRegistry:
-    def __init__(self, root: Path, device: str = "cpu", serialize_per_model: bool = True):
+    def __init__(self, root: Path, device: str = "cpu", serialize_per_model: bool = False):
         self.root = Path(root)
         self.device = device
         self.serialize_per_model = serialize_per_model

@@ -92,7 +92,8 @@ def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
                  training_seconds=json_number(t.get("seconds")),
                  iterations=t.get("iterations"), views=views, size=cfg.get("size"),
                  thresholds=Thresholds(**registry.thresholds(entry)),
-                 job_id=meta.get("job_id"))
+                 job_id=meta.get("job_id"),
+                 warnings=[str(w) for w in t.get("warnings") or []])
 
 
 @router.post("", status_code=202, response_model=Job, dependencies=[MANAGE],

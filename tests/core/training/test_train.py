@@ -69,3 +69,54 @@ def test_saved_model_renders_identically(tiny_model, tmp_path):
     assert len(again.train_views) == len(model.train_views)
     assert again.metadata["training"]["gaussians"] == len(again.cloud)
     assert torch.equal(again.extras["descriptors"], model.extras["descriptors"])
+
+
+def test_no_opacity_reset_at_the_end_of_training():
+    """A reset scheduled at the last step (iterations = reset_every) would save a faint
+    cloud: the strategy skips resets within ``reset_recovery`` steps of the end."""
+    import torch
+    from torch import nn
+
+    from core.splat import RenderOutput
+    from core.training import DensifyConfig, DensifyStrategy
+
+    cfg = DensifyConfig(start=10_000, stop=10_000, every=100, reset_every=1000,
+                        reset_recovery=500)
+    for iterations, expect_reset in ((1000, False), (1600, True)):
+        params = {"means": nn.Parameter(torch.zeros(4, 3)),
+                  "opacity_logits": nn.Parameter(torch.full((4,), 3.0))}
+        opt = torch.optim.Adam([{"params": [p], "name": k} for k, p in params.items()])
+        strategy = DensifyStrategy(cfg, 1.0, iterations)
+        out = RenderOutput(torch.zeros(3, 2, 2), torch.zeros(1, 2, 2), torch.zeros(1, 2, 2),
+                           torch.zeros(4, 2), torch.zeros(4, dtype=torch.long))
+        strategy.step_post_backward(params, opt, out, 1000, 2, 2)
+        reset = float(params["opacity_logits"].max()) < 0
+        assert reset == expect_reset, iterations
+
+
+def test_quality_warnings_flag_a_collapsed_model():
+    from core.training.pipeline import quality_warnings
+    from core.training.train import TrainResult
+
+    def result(final, history):
+        return TrainResult(None, [], [], final, None, None, 1.0, 1000,
+                           [{"holdout_psnr": p} for p in history])
+
+    assert quality_warnings(result(28.0, [27.0, 28.5])) == []
+    drop = quality_warnings(result(15.3, [25.0, 28.5]))
+    assert any("below the best" in w for w in drop) and any("below 20" in w for w in drop)
+
+
+@pytest.mark.slow
+def test_1000_iterations_train_as_well_as_1100(tiny_class):
+    """The cpu preset's opacity reset falls on step 1000: a 1000-iteration run must not end
+    on it (it once saved a 15 dB model from a 28 dB run)."""
+    from core.training import TrainConfig
+
+    views = load_train_views(tiny_class, TINY_SIZE)
+    psnr = {}
+    for n in (1000, 1100):
+        cfg = TrainConfig.cpu(size=TINY_SIZE, iterations=n, max_gaussians=6000,
+                              init_points=2500, holdout_every=20)
+        psnr[n] = train_cloud(views, cfg).holdout_psnr
+    assert psnr[1000] > psnr[1100] - 1.5, psnr
