@@ -5,22 +5,36 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
 from core.anomaly import Detector, calibrate
+from core.anomaly.calibrate import recall_summary
+from core.evaluation.report import calibration_report
+from core.io.images import png_bytes
 
 from ..main import existing_path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", type=existing_path, help="model directory")
+    p.add_argument("--statistic", default="pseudo", choices=["pseudo", "robust"],
+                   help="pseudo: highest F1 against synthetic 3D defects on the cloud "
+                        "(default); robust: median + 6 robust sigmas of the held-out scores")
     p.add_argument("--margin", type=float, default=0.1,
-                   help="relative margin above the normal scores")
+                   help="robust: relative margin of the pixel threshold")
 
 
 def run(args: argparse.Namespace) -> int:
     det = Detector.load(args.model)
     views = det.model.holdout_views or det.model.train_views
-    cal = calibrate(det, views, margin=args.margin)
+    cal = calibrate(det, views, statistic=args.statistic, margin=args.margin)
     det.model.save_metadata(args.model)
-    print(json.dumps({k: cal[k] for k in ("image_threshold", "pixel_threshold", "views")}))
+    if "pseudo_defects" in cal:
+        (Path(args.model) / "calibration.png").write_bytes(png_bytes(calibration_report(cal)))
+        for line in recall_summary(cal["expected_recall"]):
+            print(f"expected recall: {line}", file=sys.stderr)
+    print(json.dumps({k: cal.get(k) for k in ("statistic", "image_threshold", "pixel_threshold",
+                                              "uncertain_below", "views", "normals",
+                                              "false_alarm_rate", "expected_recall")}))
     return 0

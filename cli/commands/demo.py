@@ -190,6 +190,7 @@ def _demo(http, args: argparse.Namespace, work: Path) -> int:
           f"{model['gaussians']} Gaussians, held-out PSNR {model['training_psnr']:.1f} dB, "
           f"image threshold {th['image_threshold']:.4g}")
 
+    verdicts = []
     truth = json.loads((root / "test_poses.json").read_text())
     poses = {f["file_path"]: f["transform_matrix"] for f in truth["frames"]}
     for name in ("test/good/0.png", f"test/{args.defect}/0.png"):
@@ -213,8 +214,27 @@ def _demo(http, args: argparse.Namespace, work: Path) -> int:
               f"{_fmt(d['pose']['quaternion_wxyz'])}; error {math.degrees(rot):.1f} deg, "
               f"{trans:.3f} units")
         print("  time: " + ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in d["timings"].items()))
+        verdicts.append((name, "normal" if "/good/" in name else "anomalous", d["label"]))
+    ok, lines = verdict_check(verdicts)
+    print()
+    for line in lines:
+        print(line)
     print(f"\ndone in {time.monotonic() - t0:.0f} s")
-    return 0
+    return 0 if ok else 1
+
+
+def verdict_check(verdicts: list[tuple[str, str, str]]) -> tuple[bool, list[str]]:
+    """The demo's self-check: ``(image, expected label, label)`` each; all must match."""
+    lines, ok = [], True
+    for name, want, got in verdicts:
+        if got == want:
+            lines.append(f"verdict OK: {name} is {got}")
+        else:
+            ok = False
+            lines.append(f"verdict WRONG: {name} should be {want} but the service said {got}")
+    lines.append("the demo's verdicts are right" if ok else
+                 "the demo's verdicts are WRONG: the model does not tell these parts apart")
+    return ok, lines
 
 
 def _fmt(values) -> str:

@@ -22,6 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def result_summary(res: DetectionResult) -> dict:
     """The result with the API's field names (``POST /detect``), without the images."""
     return {"score": res.score, "normalized_score": res.normalized_score, "label": res.label,
+            "reason": res.reason, "pose_agreement": res.pose_agreement,
             "anomalous_fraction": float(res.mask.float().mean()),
             "pose": {"cam_to_world": res.cam_to_world.tolist(),
                      "quaternion_wxyz": res.quaternion_wxyz.tolist(),
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     if args.overlay:
         from core.evaluation import save_overlay
 
-        save_overlay(args.overlay, image, res)
+        save_overlay(args.overlay, image, res,
+                     threshold=det.effective_thresholds()[0] if det.calibrated else None)
     print(json.dumps(result_summary(res), indent=None if args.json else 2))
     return 0

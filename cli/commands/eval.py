@@ -31,6 +31,7 @@ def run(args: argparse.Namespace) -> int:
     det = Detector.load(args.model)
     items = subset(load_test_items(args.dataset, det.working_size), args.limit)
     keep = None
+    threshold = det.effective_thresholds()[0] if det.calibrated else None
     if args.overlays:
         out = Path(args.overlays)
         out.mkdir(parents=True, exist_ok=True)
@@ -39,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
         def keep(item, res):
             if shown.get(item.defect_type, 0) < 3:
                 shown[item.defect_type] = shown.get(item.defect_type, 0) + 1
-                save_overlay(out / (item.name.replace("/", "_")), item.image, res)
+                save_overlay(out / (item.name.replace("/", "_")), item.image, res,
+                             truth=item.mask[0], threshold=threshold)
     result = {"class": Path(args.dataset).name,
               **evaluate_detection(det, items, None if args.quiet else log, keep)}
     print(json.dumps(result, indent=None if args.json else 2))

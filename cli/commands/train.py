@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from core.anomaly.calibrate import recall_summary
 from core.io import load_train_views
 from core.training import TrainConfig, TrainProgress, build_model
 
@@ -56,6 +57,12 @@ def run(args: argparse.Namespace) -> int:
         t = meta["training"]
         for w in t.get("warnings", []):
             sys.stderr.write(f"warning: {w}\n")
+        cal = meta.get("calibration") or {}
+        if cal.get("expected_recall"):
+            print(f"threshold {cal['image_threshold']:.4g} (highest F1 against synthetic "
+                  f"defects); expected recall:")
+            for line in recall_summary(cal["expected_recall"]):
+                print(f"  {line}")
         print(f"wrote {args.out}: {t['gaussians']} Gaussians, held-out PSNR "
               f"{t['holdout_psnr']:.2f} dB, SSIM {t['holdout_ssim']:.4f}, {t['seconds']:.0f} s")
     return 0

@@ -1,29 +1,54 @@
-"""Thresholds from defect-free images only: a service must decide before it has seen a
-defect.
+"""Thresholds set before any real defect was seen, from the product's held-out defect-free
+views and synthetic 3D defects on its own cloud (:mod:`core.anomaly.pseudo`).
 
-The whole detection (coarse and fine pose, then scoring) runs on the held-out defect-free
-views of the model, whose poses it does not get. Then
+The whole detection (coarse and fine pose, then scoring) runs on every calibration image,
+whose pose it does not get:
 
-* term weights: each term of the anomaly map (RGB, each feature layer) is divided by its
-  mean over those views, so that every term counts about equally (the raw feature errors
-  of the deeper layers are orders of magnitude larger and would drown the rest; measured on
-  a generated class: image AUROC 0.793 -> 0.807, pixel AUROC 0.975 -> 0.982, AUPRO 0.902 ->
-  0.926 against the paper's unweighted sum);
-* image threshold = median + ``z`` robust standard deviations (1.4826 x the median
-  absolute deviation) of the held-out image scores, z = 6. Not the maximum: one held-out
-  view whose pose search failed scores like a defect and would lift a max-based threshold
-  above most real defects (seen on generated classes: 626 against a median of 31);
-* pixel threshold = (1 + margin) x the ``pixel_quantile`` quantile of the map values of
-  the held-out views that score below the image threshold.
+* normals: each held-out view, and ``shifts`` copies of it moved by a few pixels (a small
+  pan of the camera; the background is white, so nothing is lost at the border);
+* pseudo-defects (``statistic="pseudo"``, the default): for each held-out view, one defect
+  of each kind (Burrs, Missing, Stains), of a random size, added to the real photo.
 
-All are stored in the model's metadata (``calibration``), with the scores they came from.
+From them:
+
+* term weights: each term of the anomaly map (RGB, each feature layer) divided by its mean
+  over the normals, so that every term counts about equally;
+* image threshold: the operating point of the highest F1 between normals and
+  pseudo-defects with at most 5% false alarms on the normals (:func:`f1_threshold`);
+* pixel threshold: the highest pixel-level F1 of the maps against the pseudo-defect masks;
+* expected recall per defect kind and size, at the image threshold;
+* ``uncertain_below``: the median pose agreement
+  (:func:`core.anomaly.detect.pose_agreement`) of the normals less 4 robust sigmas (at
+  least 0.1): below it the pose search lost the part and the answer is "uncertain"; such
+  calibration images are left out of the thresholds below;
+* ``score_spread``: the robust spread of the normal scores (1.4826 MAD), for the
+  normalised score.
+
+``statistic="robust"`` is the earlier rule (held-out views only): image threshold =
+median + ``z`` x 1.4826 x MAD of their scores, pixel threshold = (1 + margin) x the
+``pixel_quantile`` quantile of their map values. All is stored in the model's metadata
+(``calibration``), with the scores it came from.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import numpy as np
 import torch
+from torch import Tensor
 
 from ..io.views import View
+from .detect import pose_agreement
+from .pseudo import KINDS, pseudo_defect
+from .score import resize_map
+
+STATISTICS = ("pseudo", "robust")
+SIZE_BUCKETS = ((0.005, "under 0.5% of the image"), (0.02, "0.5-2% of the image"),
+                (1.01, "over 2% of the image"))
+MAX_FALSE_ALARM = 0.05  # the operating point: at most this share of calibration normals
+UNCERTAIN_Z = 4.0  # uncertain below median - max(z robust sigmas, 0.1) of normal agreement
+UNCERTAIN_RANGE = (0.3, 0.95)
 
 
 def robust_threshold(scores: list[float], z: float = 6.0) -> float:
@@ -34,44 +59,190 @@ def robust_threshold(scores: list[float], z: float = 6.0) -> float:
     return float(med + z * sigma.clamp_min(1e-6 * med.abs().clamp_min(1.0)))
 
 
-def calibrate(detector, views: list[View], *, margin: float = 0.1,
-              pixel_quantile: float = 0.999, z: float = 6.0) -> dict:
-    """Run ``detector`` (a :class:`core.anomaly.Detector`) on ``views`` and derive its term
-    weights and thresholds; returns the ``calibration`` metadata (also applied)."""
+def f1_threshold(normal: list[float], defect: list[float],
+                 max_false_alarm: float = 1.0) -> float:
+    """The threshold (``score > t`` is anomalous) of the highest F1 of ``defect`` against
+    ``normal`` scores among those that call at most ``max_false_alarm`` of the normals
+    anomalous, half-way between the two scores it falls between (the lowest such threshold
+    when several tie)."""
+    values = sorted(set(normal) | set(defect))
+    cuts = [values[0] - 1e-9 * max(1.0, abs(values[0]))]
+    cuts += [(a + b) / 2 for a, b in zip(values, values[1:])]
+    cuts.append(values[-1] * (1 + 1e-9) + 1e-12)
+    n, d = np.asarray(normal), np.asarray(defect)
+    best, best_f1 = cuts[-1], -1.0
+    for t in cuts:
+        tp = int((d > t).sum())
+        fp = int((n > t).sum())
+        if fp > max_false_alarm * len(n):
+            continue
+        f1 = 2 * tp / (2 * tp + fp + (len(d) - tp)) if len(d) else 0.0
+        if f1 > best_f1:
+            best, best_f1 = t, f1
+    return float(best)
+
+
+def shifted(image: Tensor, dx: int, dy: int) -> Tensor:
+    """``image [3, H, W]`` moved by ``(dx, dy)`` pixels, white where it moved away."""
+    out = torch.ones_like(image)
+    h, w = image.shape[-2:]
+    ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
+    xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+    out[:, yd, xd] = image[:, ys, xs]
+    return out
+
+
+def _pixel_f1_threshold(maps: list[Tensor], masks: list[Tensor], normals: list[Tensor],
+                        rng: np.random.Generator) -> float:
+    """The map value of the highest pixel F1 against the masks (normal maps: all
+    negatives), over 64 candidates between quantiles of the defect pixels' values."""
+    pos = torch.cat([m[k] for m, k in zip(maps, masks)]).double()
+    neg = torch.cat([m[~k] for m, k in zip(maps, masks)] + [m.flatten() for m in normals])
+    if neg.numel() > 2_000_000:
+        neg = neg[torch.from_numpy(rng.choice(neg.numel(), 2_000_000, replace=False))]
+    neg = neg.double()
+    best, best_f1 = float(pos.quantile(0.5)), -1.0
+    for t in torch.quantile(pos, torch.linspace(0.02, 0.98, 64, dtype=torch.float64)):
+        tp = int((pos > t).sum())
+        fp = int((neg > t).sum())
+        f1 = 2 * tp / (2 * tp + fp + (pos.numel() - tp))
+        if f1 > best_f1:
+            best, best_f1 = float(t), f1
+    return best
+
+
+def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts: int = 1,
+              seed: int = 0, margin: float = 0.1, pixel_quantile: float = 0.999,
+              z: float = 6.0, progress: Callable[[str], None] | None = None) -> dict:
+    """Run ``detector`` (a :class:`core.anomaly.Detector`) on calibration images made from
+    ``views`` (held-out, defect-free, with their cameras) and derive its term weights,
+    thresholds and expected recall; returns the ``calibration`` metadata (also applied)."""
     if not views:
         raise ValueError("calibration needs at least one defect-free view")
+    if statistic not in STATISTICS:
+        raise ValueError(f"unknown statistic {statistic!r}: one of {STATISTICS}")
+    rng = np.random.default_rng(seed)
     detector.apply_calibration({})  # start uncalibrated: the config's feature distance
-    terms = []
-    for v in views:
-        query = detector.working_image(v.image)
+    size = detector.working_size
+
+    def run(image: Tensor) -> tuple[Tensor, float]:
+        query = detector.working_image(image)
         pose, _ = detector.estimate_pose(query)
-        terms.append(detector.error_terms(query, pose)[0])
-    means = torch.cat(terms).mean(dim=(0, 2, 3)).clamp_min(1e-12)
-    weights = (1.0 / means).tolist()
-    maps = [detector.combine(t, weights) for t in terms]
-    scores = [float(m.max()) for m in maps]
-    image_threshold = robust_threshold(scores, z)
-    inliers = [m for m, sc in zip(maps, scores) if sc <= image_threshold]
-    pixels = torch.cat([m.flatten() for m in inliers])
-    if pixels.numel() > 4_000_000:  # torch.quantile's input limit is 16M; subsample
-        pick = torch.randperm(pixels.numel(), generator=torch.Generator().manual_seed(0))
-        pixels = pixels[pick[:4_000_000]]
-    cal = {
-        "image_threshold": image_threshold,
-        "pixel_threshold": (1 + margin) * float(torch.quantile(pixels, pixel_quantile)),
-        "sensitivity": 0.5,
-        "term_weights": weights,
-        "feature_distance": detector.feature_distance,
-        "statistic": f"image: median + {z} x 1.4826 x MAD of held-out scores; pixel: "
-                     f"(1+{margin}) x {pixel_quantile} quantile of the map values of held-out "
-                     f"views below the image threshold; terms weighted by 1 / held-out mean; "
-                     f"{detector.feature_distance} feature distance",
-        "outliers": len(maps) - len(inliers),
-        "margin": margin,
-        "views": len(views),
-        "scores": scores,
-        "score_min": min(scores),
-        "score_max": max(scores),
-    }
-    detector.apply_calibration(cal)
+        terms, rendered = detector.error_terms(query, pose)
+        return terms, pose_agreement(query, rendered)
+
+    normals = [v.image for v in views]
+    if statistic == "pseudo":
+        for v in views:
+            for _ in range(shifts):
+                dx, dy = (int(x) for x in rng.integers(-4, 5, 2))
+                normals.append(shifted(v.image, dx, dy))
+    n_terms, n_agree = [], []
+    for k, img in enumerate(normals):
+        t, a = run(img)
+        n_terms.append(t), n_agree.append(a)
+        if progress:
+            progress(f"calibration: normal {k + 1}/{len(normals)}")
+    weights = (1.0 / torch.cat(n_terms).mean(dim=(0, 2, 3)).clamp_min(1e-12)).tolist()
+    n_maps = [detector.combine(t, weights) for t in n_terms]
+    n_scores = [float(m.max()) for m in n_maps]
+    cal = {"sensitivity": 0.5, "term_weights": weights,
+           "feature_distance": detector.feature_distance, "views": len(views),
+           "normals": len(normals), "scores": n_scores, "score_min": min(n_scores),
+           "score_max": max(n_scores), "pose_agreement_normal": n_agree}
+
+    med_a = float(np.median(n_agree))
+    sigma_a = 1.4826 * float(np.median(np.abs(np.asarray(n_agree) - med_a)))
+    uncertain_below = float(np.clip(med_a - max(UNCERTAIN_Z * sigma_a, 0.1), *UNCERTAIN_RANGE))
+    cal["uncertain_below"] = uncertain_below
+    sure = [a >= uncertain_below for a in n_agree]  # the normals whose pose was found
+    n_sure = [s for s, ok in zip(n_scores, sure) if ok] or n_scores
+    if statistic == "robust":
+        image_threshold = robust_threshold(n_scores, z)
+        cal["uncertain_below"] = None  # the earlier rule had no uncertain answer
+        inliers = [m for m, s in zip(n_maps, n_scores) if s <= image_threshold]
+        pixels = torch.cat([m.flatten() for m in inliers])
+        if pixels.numel() > 4_000_000:  # torch.quantile's input limit is 16M; subsample
+            pixels = pixels[torch.from_numpy(rng.choice(pixels.numel(), 4_000_000,
+                                                        replace=False))]
+        cal.update(image_threshold=image_threshold,
+                   pixel_threshold=(1 + margin) * float(torch.quantile(pixels, pixel_quantile)),
+                   margin=margin,
+                   statistic=f"robust: image median + {z} x 1.4826 x MAD of held-out scores; "
+                             f"pixel (1+{margin}) x {pixel_quantile} quantile of their maps")
+    else:
+        defects = []
+        for v in views:
+            for kind in KINDS:
+                pd = pseudo_defect(detector.cloud.to("cpu"), v.camera.scaled(*size), v.image,
+                                   kind, rng)
+                if pd is None:
+                    continue
+                t, a = run(pd.image)
+                amap = detector.combine(t, weights)
+                defects.append({"kind": kind, "area": pd.area, "score": float(amap.max()),
+                                "agreement": a, "map": resize_map(amap, size[::-1]).cpu(),
+                                "mask": pd.mask.cpu(), "image": pd.image})
+                if progress:
+                    progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
+        if not defects:
+            raise ValueError("no visible pseudo-defect could be drawn on the cloud")
+        confident = [d for d in defects if d["agreement"] >= uncertain_below] or defects
+        image_threshold = f1_threshold(n_sure, [d["score"] for d in confident],
+                                       MAX_FALSE_ALARM)
+        n_small = [resize_map(m, size[::-1]).cpu() for m, ok in zip(n_maps, sure) if ok]
+        pixel_threshold = _pixel_f1_threshold([d["map"] for d in confident],
+                                              [d["mask"] for d in confident], n_small, rng)
+        cal.update(image_threshold=image_threshold, pixel_threshold=pixel_threshold,
+                   statistic=f"pseudo: image and pixel thresholds of the highest F1 between "
+                             f"held-out normals (and shifted copies) and synthetic 3D defects "
+                             f"on the product's cloud added to the held-out photos, with at "
+                             f"most {MAX_FALSE_ALARM:.0%} false alarms on the normals; images "
+                             f"whose pose agreement is below {uncertain_below:.2f} are "
+                             f"uncertain and left out",
+                   pseudo_defects=[{k: d[k] for k in ("kind", "area", "score", "agreement")}
+                                   for d in defects],
+                   expected_recall=expected_recall(defects, image_threshold),
+                   false_alarm_rate=float(np.mean(np.asarray(n_sure) > image_threshold)),
+                   uncertain_rate=float(np.mean([not ok for ok in sure]
+                                                + [d["agreement"] < uncertain_below
+                                                   for d in defects])))
+        cal["examples"] = defects[:6]  # for the report; not stored (see strip_examples)
+    n_med = float(np.median(n_sure))
+    spread = 1.4826 * float(np.median(np.abs(np.asarray(n_sure) - n_med)))
+    cal["score_spread"] = max(spread, 0.05 * abs(cal["image_threshold"]))
+    detector.apply_calibration(strip_examples(cal))
     return cal
+
+
+def strip_examples(cal: dict) -> dict:
+    """The calibration without its example tensors (what goes into ``model.json``)."""
+    return {k: v for k, v in cal.items() if k != "examples"}
+
+
+def expected_recall(defects: list[dict], threshold: float) -> dict:
+    """Share of the pseudo-defects of each kind, and of each kind and size, scoring above
+    ``threshold``: ``{kind: {"recall", "count", "by_size": {bucket: {"recall", "count"}}}}``."""
+    out = {}
+    for kind in sorted({d["kind"] for d in defects}):
+        mine = [d for d in defects if d["kind"] == kind]
+        by_size, lo = {}, 0.0
+        for hi, name in SIZE_BUCKETS:
+            group = [d for d in mine if lo <= d["area"] < hi]
+            if group:
+                by_size[name] = {"recall": sum(d["score"] > threshold for d in group) / len(group),
+                                 "count": len(group)}
+            lo = hi
+        out[kind] = {"recall": sum(d["score"] > threshold for d in mine) / len(mine),
+                     "count": len(mine), "by_size": by_size}
+    return out
+
+
+def recall_summary(recall: dict) -> list[str]:
+    """Lines for people: ``Stains over 2% of the image: 95% (20)``."""
+    lines = []
+    for kind, r in recall.items():
+        lines.append(f"{kind}: {100 * r['recall']:.0f}% of {r['count']}")
+        for name, b in r["by_size"].items():
+            lines.append(f"  {kind} {name}: {100 * b['recall']:.0f}% ({b['count']})")
+    return lines

@@ -47,13 +47,15 @@ class DetectConfig:
 @dataclass
 class DetectionResult:
     score: float  # raw image score (max of the anomaly map)
-    normalized_score: float  # 0..1, the image threshold at 0.5
-    label: str  # "normal" | "anomalous"
+    normalized_score: float  # 0..1, the image threshold at 0.5 (normalize_score)
+    label: str  # "normal" | "anomalous" | "uncertain" (pose not trusted) | "uncalibrated"
     anomaly_map: Tensor  # [H, W] float32 at the input's resolution
     mask: Tensor  # [H, W] bool at the input's resolution
     pose: PoseResult
     timings: dict[str, float]  # seconds: decode, coarse, refine, score, total
     render: Tensor | None = None  # [3, h, w] the anomaly-free render at the working size
+    pose_agreement: float = float("nan")  # share of the part's pixels render and query agree on
+    reason: str | None = None  # why the label is "uncertain"
 
     @property
     def cam_to_world(self) -> Tensor:
@@ -68,11 +70,28 @@ class DetectionResult:
         return self.pose.translation
 
 
-def normalize_score(score: float, threshold: float, low: float, high: float) -> float:
-    """anomalib's min-max normalisation around the threshold: ``0.5 + (s - t) / (hi - lo)``
-    clipped to [0, 1], with ``lo, hi`` the calibration scores' range."""
-    spread = max(high - low, 1e-12) if high > low else max(abs(threshold), 1e-12)
-    return float(min(1.0, max(0.0, 0.5 + (score - threshold) / spread)))
+def normalize_score(score: float, threshold: float, spread: float) -> float:
+    """A logistic around the threshold: ``1 / (1 + exp(-(s - t) / spread))``, so 0.5 at the
+    threshold, strictly increasing in the raw score and informative on both sides of it;
+    ``spread`` is the robust spread of the normal calibration scores (a normal image one
+    spread below the threshold scores 0.27, one spread above 0.73)."""
+    z = (score - threshold) / max(spread, 1e-12)
+    return float(1.0 / (1.0 + math.exp(-max(-60.0, min(60.0, z)))))
+
+
+AGREE_TOLERANCE = 0.15  # |render - query| (max over RGB) below this: the pixel agrees
+FOREGROUND = 0.04  # a pixel differs from the white background by more than this
+
+
+def pose_agreement(query: Tensor, rendered: Tensor) -> float:
+    """Share of the part's pixels (foreground in the query or the render, ``[3, h, w]``
+    both) where the render at the refined pose agrees with the query: near 1 for a right
+    pose (a defect costs only its own pixels), far lower for a pose that lost the part."""
+    fg = ((1 - query).amax(0) > FOREGROUND) | ((1 - rendered).amax(0) > FOREGROUND)
+    if not fg.any():
+        return 1.0
+    agree = (query - rendered).abs().amax(0) < AGREE_TOLERANCE
+    return float(agree[fg].float().mean())
 
 
 class Detector:
@@ -108,7 +127,10 @@ class Detector:
         # calibrations from before the option existed were made with the paper's l2
         self.feature_distance = (cal.get("feature_distance", "l2") if cal
                                  else self.config.feature_distance)
-        self._score_range = (cal.get("score_min", 0.0), cal.get("score_max", 0.0))
+        thr = cal.get("image_threshold") or 1.0
+        self.score_spread = float(cal.get("score_spread") or 0.1 * abs(thr))
+        # below this pose agreement the answer is "uncertain" (None: never)
+        self.uncertain_below: float | None = cal.get("uncertain_below")
         # weights of the map's terms (RGB, then each feature layer); None: the paper's 1s
         self.term_weights: list[float] | None = cal.get("term_weights")
 
@@ -213,18 +235,27 @@ class Detector:
         t1 = time.perf_counter()
         amap, rendered = self.score(query, pose)
         score = float(amap.max())
+        agreement = pose_agreement(query, rendered)
         full_map = resize_map(amap, (h, w)).cpu()
+        reason = None
         if self.calibrated:
             image_thr, pixel_thr = self.effective_thresholds()
             label = "anomalous" if score > image_thr else "normal"
             mask = full_map > pixel_thr
-            norm = normalize_score(score, image_thr, *self._score_range)
+            norm = normalize_score(score, image_thr, self.score_spread)
+            if self.uncertain_below is not None and agreement < self.uncertain_below:
+                label = "uncertain"
+                reason = (f"the pose search did not find the part: only {100 * agreement:.0f}% "
+                          f"of its pixels agree with the render (calibrated minimum "
+                          f"{100 * self.uncertain_below:.0f}%); a person should look")
         else:  # an uncalibrated model still reports raw scores
-            label, mask, norm = "uncalibrated", torch.zeros_like(full_map, dtype=torch.bool), float("nan")
+            label, norm = "uncalibrated", float("nan")
+            mask = torch.zeros_like(full_map, dtype=torch.bool)
         timings["score"] = time.perf_counter() - t1
         timings["decode"] = decode_seconds
         timings["total"] = time.perf_counter() - t0 + decode_seconds
-        return DetectionResult(score, norm, label, full_map, mask, pose, timings, rendered)
+        return DetectionResult(score, norm, label, full_map, mask, pose, timings, rendered,
+                               agreement, reason)
 
     @torch.no_grad()
     def detect_without_pose(self, image: Tensor) -> tuple[float, Tensor]:

@@ -176,6 +176,14 @@ def write_png(path: str | Path, image: Tensor | np.ndarray) -> None:
         raise OSError(f"{path}: could not write the PNG")
 
 
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """An ``[H, W, 3]`` uint8 RGB array as PNG bytes."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 array
+        raise ValueError("could not encode the PNG")
+    return buf.tobytes()
+
+
 def resize_image(image: Tensor, width: int, height: int) -> Tensor:
     """``[3, H, W] -> [3, height, width]`` (bilinear, antialiased when shrinking)."""
     if image.shape[-1] == width and image.shape[-2] == height:

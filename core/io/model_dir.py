@@ -8,6 +8,7 @@ Layout of a model directory::
     model.json       metadata: config, versions, held-out PSNR/SSIM, training time,
                      Gaussian count, and whatever later stages add (thresholds, ...)
     extras/*.pt      tensors later stages attach (e.g. retrieval descriptors)
+    calibration.png  the calibration report for people (scores, thresholds, examples)
 
 Writes are atomic: everything goes to a temporary sibling directory that is renamed over
 the target, so a crash leaves either the old model or the new one, never half of one.
@@ -44,6 +45,7 @@ class ProductModel:
     holdout_views: list[View]
     metadata: dict = field(default_factory=dict)
     extras: dict[str, Tensor] = field(default_factory=dict)
+    files: dict[str, bytes] = field(default_factory=dict)  # written beside model.json (reports)
 
     @property
     def views(self) -> list[View]:
@@ -78,6 +80,8 @@ class ProductModel:
                 write_png(d / "views" / f"{name}.png", v.image)
                 entries.append({"name": name, "split": split, "camera": v.camera.to_dict()})
         write_json_atomic(d / "views.json", entries)
+        for name, data in self.files.items():
+            (d / name).write_bytes(data)
         if self.extras:
             (d / "extras").mkdir()
             for key, t in self.extras.items():

@@ -12,6 +12,8 @@ import torch
 
 from ..anomaly.calibrate import calibrate
 from ..anomaly.detect import Detector
+from ..evaluation.report import calibration_report
+from ..io.images import png_bytes
 from ..io.model_dir import ProductModel, software_versions
 from ..io.views import View
 from .config import TrainConfig
@@ -79,6 +81,9 @@ def build_model(views: list[View], config: TrainConfig | None = None, *,
                                    result.holdout_psnr, len(cloud), result.seconds, 0.0,
                                    stage="calibrate"))
         cal = calibrate(detector, held)
-        cal["calibrated_on"] = "holdout" if result.holdout_views else "train (no views held out)"
+        meta["calibration"]["calibrated_on"] = ("holdout" if result.holdout_views
+                                                else "train (no views held out)")
+        if "pseudo_defects" in cal:
+            model.files["calibration.png"] = png_bytes(calibration_report(cal))
     meta["build_seconds"] = round(time.perf_counter() - start, 2)
     return model

@@ -96,6 +96,12 @@ class Thresholds(BaseModel):
         None, description="the image threshold calibration chose at training time")
     calibrated_pixel_threshold: Optional[float] = None
     overridden: bool = Field(False, description="true when PATCH changed the calibration")
+    uncertain_below: Optional[float] = Field(
+        None, description="pose agreement below which the answer is `uncertain`")
+    statistic: Optional[str] = Field(None, description="how calibration chose the thresholds")
+    expected_recall: Optional[dict] = Field(
+        None, description="share of synthetic defects of each kind (and size) the threshold "
+                          "catches, measured at calibration")
 
 
 class Model(BaseModel):
@@ -168,9 +174,16 @@ class Detection(BaseModel):
     version: int
     score: float = Field(description="raw image anomaly score")
     normalized_score: Optional[float] = Field(
-        description="score normalised by the calibration on defect-free views (0..1, the "
-                    "image threshold at 0.5); null for an uncalibrated model")
-    label: Literal["normal", "anomalous", "uncalibrated"]
+        description="a logistic of the raw score around the image threshold (0.5 there, "
+                    "strictly increasing, the spread of the normal calibration scores as its "
+                    "scale); null for an uncalibrated model")
+    label: Literal["normal", "anomalous", "uncertain", "uncalibrated"] = Field(
+        description="what the line acts on: `uncertain` when the pose search did not find "
+                    "the part (see `reason`): send the part to a person")
+    reason: Optional[str] = Field(None, description="why the label is `uncertain`")
+    pose_agreement: Optional[float] = Field(
+        None, description="share of the part's pixels where the render at the estimated "
+                          "pose agrees with the image (the pose confidence)")
     image_threshold: Optional[float] = Field(description="image threshold in force (after "
                                                          "sensitivity)")
     pixel_threshold: Optional[float] = Field(description="pixel threshold in force (after "

@@ -32,6 +32,8 @@ class Inspection:
     score: float
     normalized_score: Optional[float]
     label: str
+    reason: Optional[str]
+    pose_agreement: Optional[float]
     image_threshold: Optional[float]
     pixel_threshold: Optional[float]
     width: int
@@ -112,7 +114,9 @@ def inspect(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
     return Inspection(
         model_id=entry.id, product=entry.product, version=entry.version,
         score=float(result.score), normalized_score=json_number(result.normalized_score),
-        label=str(result.label), image_threshold=json_number(image_threshold),
+        label=str(result.label), reason=result.reason,
+        pose_agreement=json_number(result.pose_agreement),
+        image_threshold=json_number(image_threshold),
         pixel_threshold=json_number(pixel_threshold), width=w, height=h,
         cam_to_world=c2w.tolist(),
         quaternion_wxyz=[float(x) for x in torch.as_tensor(result.quaternion_wxyz)],

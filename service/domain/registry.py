@@ -321,7 +321,8 @@ class ModelRegistry:
                 "sensitivity": json_number(sensitivity),
                 "calibrated_image_threshold": json_number(cal.get("image_threshold")),
                 "calibrated_pixel_threshold": json_number(cal.get("pixel_threshold")),
-                "overridden": bool(o)}
+                "overridden": bool(o), "uncertain_below": json_number(cal.get("uncertain_below")),
+                "statistic": cal.get("statistic"), "expected_recall": cal.get("expected_recall")}
 
 
 def effective_thresholds(det) -> tuple[float | None, float | None]:

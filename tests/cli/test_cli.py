@@ -113,3 +113,14 @@ def test_synth_writes_the_views_asked_for(tmp_path, capsys):
     assert len(list((tmp_path / "00Brickling" / "train" / "good").glob("*.png"))) == 24
     assert main(["synth", *args]) == 2  # refuses to overwrite without --overwrite
     assert "exists" in _error_line(capsys)
+
+
+def test_demo_self_check_fails_on_a_wrong_verdict():
+    from cli.commands.demo import verdict_check
+
+    ok, lines = verdict_check([("good.png", "normal", "normal"),
+                               ("Missing.png", "anomalous", "anomalous")])
+    assert ok and "right" in lines[-1]
+    ok, lines = verdict_check([("good.png", "normal", "normal"),
+                               ("Missing.png", "anomalous", "normal")])  # threshold too high
+    assert not ok and any("WRONG: Missing.png" in line for line in lines)

@@ -410,7 +410,7 @@ def test_detect_flow_and_concurrency(tmp_path, trained, synth_class):
                 r = await c.post(f"/models/{mid}/detect", files={"image": ("good.png", good)})
                 assert r.status_code == 200, r.text
                 first = r.json()
-                assert first["label"] in ("normal", "anomalous")
+                assert first["label"] in ("normal", "anomalous", "uncertain")
                 assert 0 <= first["normalized_score"] <= 1
                 assert first["width"] == 32 and first["height"] == 32
                 assert np.asarray(first["pose"]["cam_to_world"]).shape == (4, 4)

@@ -74,7 +74,7 @@ def test_robust_threshold_ignores_one_failed_view():
     assert 12.0 < thr < 30.0
 
 
-def test_normalize_score():
-    assert normalize_score(5.0, 5.0, 1.0, 4.0) == 0.5
-    assert normalize_score(100.0, 5.0, 1.0, 4.0) == 1.0
-    assert normalize_score(0.0, 5.0, 1.0, 4.0) == 0.0
+def test_normalize_score_saturates_far_from_the_threshold():
+    assert normalize_score(5.0, 5.0, 1.0) == 0.5
+    assert normalize_score(100.0, 5.0, 1.0) > 0.999
+    assert normalize_score(-100.0, 5.0, 1.0) < 0.001

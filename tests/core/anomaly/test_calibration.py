@@ -1,0 +1,122 @@
+"""Calibration from synthetic 3D defects, the uncertain answer and the normalised score."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from core.anomaly import Detector, normalize_score
+from core.anomaly.calibrate import expected_recall, f1_threshold, shifted
+from core.anomaly.detect import pose_agreement
+from core.anomaly.pseudo import KINDS, defective_cloud, pseudo_defect, visible_gaussians
+from core.io import ProductModel
+from core.splat import render
+
+
+@pytest.fixture(scope="module")
+def model(tiny_model):
+    return ProductModel.load(tiny_model)
+
+
+def test_normalized_score_is_strictly_monotone_and_half_at_the_threshold():
+    xs = np.linspace(-50, 150, 401)
+    ys = [normalize_score(x, 40.0, 10.0) for x in xs]
+    assert all(b > a for a, b in zip(ys, ys[1:]))
+    assert normalize_score(40.0, 40.0, 10.0) == 0.5
+    assert 0.2 < normalize_score(30.0, 40.0, 10.0) < 0.3  # informative below the threshold
+    assert 0.7 < normalize_score(50.0, 40.0, 10.0) < 0.8
+
+
+def test_f1_threshold_lies_between_normals_and_defects():
+    t = f1_threshold([1.0, 2.0, 3.0], [5.0, 6.0, 7.0])
+    assert 3.0 < t < 5.0
+    # one normal among the defects: with a 5% false-alarm budget it stays below
+    t = f1_threshold([1.0, 2.0, 3.0, 6.5], [5.0, 6.0, 7.0], max_false_alarm=0.0)
+    assert t > 6.5
+
+
+def test_shifted_fills_with_white():
+    img = torch.zeros(3, 8, 8)
+    out = shifted(img, 2, -1)
+    assert out[:, :, :2].eq(1).all() and out[:, -1:, :].eq(1).all()
+    assert out[:, :7, 2:].eq(0).all()
+
+
+def test_expected_recall_by_kind_and_size():
+    defects = [{"kind": "Stains", "area": 0.001, "score": 5.0},
+               {"kind": "Stains", "area": 0.03, "score": 1.0},
+               {"kind": "Missing", "area": 0.01, "score": 9.0}]
+    r = expected_recall(defects, 2.0)
+    assert r["Stains"]["recall"] == 0.5 and r["Missing"]["recall"] == 1.0
+    assert r["Stains"]["by_size"]["under 0.5% of the image"]["recall"] == 1.0
+    assert r["Stains"]["by_size"]["over 2% of the image"]["recall"] == 0.0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_pseudo_defect_lies_on_the_part_and_its_removal_restores_the_render(
+        model, kind):
+    cloud = model.cloud
+    view = model.holdout_views[0]
+    rng = np.random.default_rng(1)
+    pd = pseudo_defect(cloud, view.camera, view.image, kind, rng)
+    assert pd is not None and pd.mask.any() and pd.kind == kind
+    with torch.no_grad():
+        out = render(cloud, view.camera)
+    silhouette = torch.nn.functional.max_pool2d((out.alpha[None] > 0.05).float(), 5, 1, 2)[0, 0] > 0
+    if kind != "Burrs":  # a burr may stick out of the silhouette; the others lie inside it
+        assert silhouette[pd.mask].float().mean() > 0.95
+    # outside the mask the photo is unchanged: taking the defect away restores it
+    assert torch.allclose(pd.image[:, ~pd.mask], view.image[:, ~pd.mask], atol=0.041)
+    assert visible_gaussians(cloud, view.camera).numel() > 0
+    centre = cloud.means[0]
+    same = defective_cloud(cloud, kind, centre, 0.0, rng)  # an empty ball: nothing changes
+    with torch.no_grad():
+        assert torch.allclose(render(same, view.camera).image, out.image, atol=1e-6)
+
+
+def test_a_pose_forced_far_off_is_uncertain(model, monkeypatch):
+    det = Detector(model)
+    assert det.calibrated and det.uncertain_below is not None
+    view = model.train_views[0]
+    far = model.train_views[len(model.train_views) // 2].camera
+
+    def at(camera):  # the pose search ends at ``camera``
+        def search(query):
+            pose, t = Detector.estimate_pose(det, query)
+            pose.world_to_cam = camera.world_to_cam.clone()
+            return pose, t
+        return search
+
+    right = det.detect(view.image)  # the pose search's own answer
+    monkeypatch.setattr(det, "estimate_pose", at(far))
+    lost = det.detect(view.image)
+    assert lost.label == "uncertain" and "pose" in lost.reason
+    assert lost.pose_agreement < right.pose_agreement
+
+
+def test_pose_agreement_is_one_for_identical_images():
+    img = torch.ones(3, 16, 16)
+    img[:, 4:12, 4:12] = 0.3
+    assert pose_agreement(img, img) == 1.0
+    moved = torch.roll(img, 6, dims=2)
+    assert pose_agreement(img, moved) < 0.6
+    assert math.isclose(pose_agreement(torch.ones(3, 4, 4), torch.ones(3, 4, 4)), 1.0)
+
+
+def test_tiny_model_calibration_separates_normals_and_pseudo_defects(model):
+    cal = model.metadata["calibration"]
+    assert cal["statistic"].startswith("pseudo")
+    normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"])
+               if a >= cal["uncertain_below"]]
+    defects = [d["score"] for d in cal["pseudo_defects"]
+               if d["agreement"] >= cal["uncertain_below"]]
+    t = cal["image_threshold"]
+    assert np.mean(np.asarray(normals) > t) <= 0.05 + 1e-9  # the operating point
+    assert np.median(normals) < t  # above the bulk of the normals
+    # the threshold is the lowest one the false-alarm budget allows, or one that catches
+    # some pseudo-defects: nothing between it and the next normal below would catch more
+    below = [s for s in normals if s <= t]
+    assert not [d for d in defects if max(below) < d <= t]
+    recall = {k: v["recall"] for k, v in cal["expected_recall"].items()}
+    assert set(recall) <= set(KINDS) and all(0.0 <= r <= 1.0 for r in recall.values())
