@@ -15,17 +15,12 @@ from urllib.parse import urlparse
 
 import httpx
 
+from core.evaluation.bench_raster import status_mb
+
 
 def rss_mb(pid: int) -> float | None:
     """Resident memory of process ``pid`` in MB (Linux), else ``None``."""
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return None
+    return status_mb("VmRSS", pid)
 
 
 def check_loopback(url: str) -> None:
@@ -86,14 +81,7 @@ def load_round(url: str, model_id: str, image: bytes, *, clients: int, seconds: 
 
 def peak_mb(pid: int) -> float | None:
     """The peak resident memory of ``pid`` since its mark was last reset (Linux VmHWM)."""
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return None
+    return status_mb("VmHWM", pid)
 
 
 def reset_peak(pid: int) -> bool:

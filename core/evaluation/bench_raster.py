@@ -48,10 +48,11 @@ def raster_camera(size: int):
     return Camera.look_at(eye, [0.0, 0.0, 0.0], [0.0, -1.0, 0.0], math.radians(40), size, size)
 
 
-def _status_mb(field: str) -> float | None:
-    """``VmHWM`` (peak) or ``VmRSS`` (current) resident memory from /proc, in MB."""
+def status_mb(field: str, pid: int | str = "self") -> float | None:
+    """``VmHWM`` (peak) or ``VmRSS`` (current) resident memory of a process from /proc, in
+    MB; ``None`` where there is no /proc."""
     try:
-        with open("/proc/self/status") as f:
+        with open(f"/proc/{pid}/status") as f:
             for line in f:
                 if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024.0
@@ -71,7 +72,7 @@ def _reset_peak_rss() -> bool:
 
 
 def _peak_rss_mb() -> float:
-    hwm = _status_mb("VmHWM")
+    hwm = status_mb("VmHWM")
     if hwm is not None:
         return hwm
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -108,7 +109,7 @@ def time_case(size: int, count: int, runs: int, backend: str, device: str) -> di
 
     # the peak over this case alone where Linux lets the mark be reset, else the process's
     reset = _reset_peak_rss()
-    rss0 = _status_mb("VmRSS") if reset else _peak_rss_mb()
+    rss0 = status_mb("VmRSS") if reset else _peak_rss_mb()
     case = {"width": size, "height": size, "gaussians": count,
             "forward_ms": median_ms(forward), "forward_backward_ms": median_ms(forward_backward)}
     case["peak_rss_mb"] = round(_peak_rss_mb(), 1)
