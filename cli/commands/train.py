@@ -59,8 +59,8 @@ def run(args: argparse.Namespace) -> int:
             sys.stderr.write(f"warning: {w}\n")
         cal = meta.get("calibration") or {}
         if cal.get("expected_recall"):
-            print(f"threshold {cal['image_threshold']:.4g} (highest F1 against synthetic "
-                  f"defects); expected recall:")
+            print(f"threshold {cal['image_threshold']:.4g}; expected recall of synthetic "
+                  f"defects on the product's cloud:")
             for line in recall_summary(cal["expected_recall"]):
                 print(f"  {line}")
         print(f"wrote {args.out}: {t['gaussians']} Gaussians, held-out PSNR "

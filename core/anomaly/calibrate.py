@@ -6,16 +6,20 @@ whose pose it does not get:
 
 * normals: each held-out view, and ``shifts`` copies of it moved by a few pixels (a small
   pan of the camera; the background is white, so nothing is lost at the border);
-* pseudo-defects (``statistic="pseudo"``, the default): for each held-out view, one defect
-  of each kind (Burrs, Missing, Stains), of a random size, added to the real photo.
+* pseudo-defects: for each held-out view, one defect of each kind (Burrs, Missing,
+  Stains), of a random size, added to the real photo.
 
 From them:
 
 * term weights: each term of the anomaly map (RGB, each feature layer) divided by its mean
   over the normals, so that every term counts about equally;
-* image threshold: the operating point of the highest F1 between normals and
-  pseudo-defects with at most 5% false alarms on the normals (:func:`f1_threshold`);
-* pixel threshold: the highest pixel-level F1 of the maps against the pseudo-defect masks;
+* thresholds, by ``statistic``: ``"robust"`` (the default) image threshold = median +
+  ``z`` x 1.4826 x MAD of the held-out scores, pixel threshold = (1 + margin) x the
+  ``pixel_quantile`` quantile of their map values (on an untuned 128 px class it gave
+  F1 0.966 and no false alarm, against 0.949 and one for ``"pseudo"``: docs/RESULTS.md);
+  ``"pseudo"``: the highest F1 between normals (with shifted copies) and pseudo-defects
+  with at most 5% false alarms on the normals (:func:`f1_threshold`), and the highest
+  pixel-level F1 against the pseudo-defect masks;
 * expected recall per defect kind and size, at the image threshold;
 * ``uncertain_below``: the median pose agreement
   (:func:`core.anomaly.detect.pose_agreement`) of the normals less 4 robust sigmas (at
@@ -24,10 +28,7 @@ From them:
 * ``score_spread``: the robust spread of the normal scores (1.4826 MAD), for the
   normalised score.
 
-``statistic="robust"`` is the earlier rule (held-out views only): image threshold =
-median + ``z`` x 1.4826 x MAD of their scores, pixel threshold = (1 + margin) x the
-``pixel_quantile`` quantile of their map values. All is stored in the model's metadata
-(``calibration``), with the scores it came from.
+All is stored in the model's metadata (``calibration``), with the scores it came from.
 """
 
 from __future__ import annotations
@@ -111,7 +112,7 @@ def _pixel_f1_threshold(maps: list[Tensor], masks: list[Tensor], normals: list[T
     return best
 
 
-def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts: int = 1,
+def calibrate(detector, views: list[View], *, statistic: str = "robust", shifts: int = 1,
               seed: int = 0, margin: float = 0.1, pixel_quantile: float = 0.999,
               z: float = 6.0, progress: Callable[[str], None] | None = None) -> dict:
     """Run ``detector`` (a :class:`core.anomaly.Detector`) on calibration images made from
@@ -157,9 +158,22 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     cal["uncertain_below"] = uncertain_below
     sure = [a >= uncertain_below for a in n_agree]  # the normals whose pose was found
     n_sure = [s for s, ok in zip(n_scores, sure) if ok] or n_scores
-    if statistic == "robust":
+    defects = []
+    for v in views:  # pseudo-defects: expected recall and report, whatever the statistic
+        for kind in KINDS:
+            pd = pseudo_defect(detector.cloud.to("cpu"), v.camera.scaled(*size), v.image,
+                               kind, rng)
+            if pd is None:
+                continue
+            t, a = run(pd.image)
+            amap = detector.combine(t, weights)
+            defects.append({"kind": kind, "area": pd.area, "score": float(amap.max()),
+                            "agreement": a, "map": resize_map(amap, size[::-1]).cpu(),
+                            "mask": pd.mask.cpu(), "image": pd.image})
+            if progress:
+                progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
+    if statistic == "robust" or not defects:
         image_threshold = robust_threshold(n_scores, z)
-        cal["uncertain_below"] = None  # the earlier rule had no uncertain answer
         inliers = [m for m, s in zip(n_maps, n_scores) if s <= image_threshold]
         pixels = torch.cat([m.flatten() for m in inliers])
         if pixels.numel() > 4_000_000:  # torch.quantile's input limit is 16M; subsample
@@ -167,26 +181,12 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
                                                         replace=False))]
         cal.update(image_threshold=image_threshold,
                    pixel_threshold=(1 + margin) * float(torch.quantile(pixels, pixel_quantile)),
-                   margin=margin,
+                   margin=margin, outliers=len(n_maps) - len(inliers),
                    statistic=f"robust: image median + {z} x 1.4826 x MAD of held-out scores; "
-                             f"pixel (1+{margin}) x {pixel_quantile} quantile of their maps")
+                             f"pixel (1+{margin}) x {pixel_quantile} quantile of their maps"
+                             + ("" if statistic == "robust" else
+                                " (no visible pseudo-defect could be drawn on the cloud)"))
     else:
-        defects = []
-        for v in views:
-            for kind in KINDS:
-                pd = pseudo_defect(detector.cloud.to("cpu"), v.camera.scaled(*size), v.image,
-                                   kind, rng)
-                if pd is None:
-                    continue
-                t, a = run(pd.image)
-                amap = detector.combine(t, weights)
-                defects.append({"kind": kind, "area": pd.area, "score": float(amap.max()),
-                                "agreement": a, "map": resize_map(amap, size[::-1]).cpu(),
-                                "mask": pd.mask.cpu(), "image": pd.image})
-                if progress:
-                    progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
-        if not defects:
-            raise ValueError("no visible pseudo-defect could be drawn on the cloud")
         confident = [d for d in defects if d["agreement"] >= uncertain_below] or defects
         image_threshold = f1_threshold(n_sure, [d["score"] for d in confident],
                                        MAX_FALSE_ALARM)
@@ -199,11 +199,13 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
                              f"on the product's cloud added to the held-out photos, with at "
                              f"most {MAX_FALSE_ALARM:.0%} false alarms on the normals; images "
                              f"whose pose agreement is below {uncertain_below:.2f} are "
-                             f"uncertain and left out",
-                   pseudo_defects=[{k: d[k] for k in ("kind", "area", "score", "agreement")}
+                             f"uncertain and left out")
+    t = cal["image_threshold"]
+    cal["false_alarm_rate"] = float(np.mean(np.asarray(n_sure) > t))
+    if defects:
+        cal.update(pseudo_defects=[{k: d[k] for k in ("kind", "area", "score", "agreement")}
                                    for d in defects],
-                   expected_recall=expected_recall(defects, image_threshold),
-                   false_alarm_rate=float(np.mean(np.asarray(n_sure) > image_threshold)),
+                   expected_recall=expected_recall(defects, t),
                    uncertain_rate=float(np.mean([not ok for ok in sure]
                                                 + [d["agreement"] < uncertain_below
                                                    for d in defects])))

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from kornia.morphology import opening
 from torch import Tensor
 
 from ..io.images import decode_image, resize_image
@@ -83,14 +84,23 @@ AGREE_TOLERANCE = 0.15  # |render - query| (max over RGB) below this: the pixel 
 FOREGROUND = 0.04  # a pixel differs from the white background by more than this
 
 
+MAX_DEFECT_SHARE = 0.5  # compact disagreement over more of the part than this: a lost pose
+
+
 def pose_agreement(query: Tensor, rendered: Tensor) -> float:
     """Share of the part's pixels (foreground in the query or the render, ``[3, h, w]``
-    both) where the render at the refined pose agrees with the query: near 1 for a right
-    pose (a defect costs only its own pixels), far lower for a pose that lost the part."""
+    both) where the render at the refined pose agrees with the query, compact blobs of
+    disagreement (a defect: at least 3 px across) counting as agreeing unless they cover
+    more than half of the part. Near 1 for a right pose, with or without a defect; far
+    lower for a pose that lost the part (thin misaligned edges everywhere, or a part that
+    disagrees as a whole)."""
     fg = ((1 - query).amax(0) > FOREGROUND) | ((1 - rendered).amax(0) > FOREGROUND)
     if not fg.any():
         return 1.0
-    agree = (query - rendered).abs().amax(0) < AGREE_TOLERANCE
+    bad = (query - rendered).abs().amax(0) >= AGREE_TOLERANCE
+    blobs = opening(bad.float()[None, None], torch.ones(3, 3, device=bad.device))[0, 0] > 0
+    share = float(blobs[fg].float().mean())
+    agree = ~bad | blobs if share <= MAX_DEFECT_SHARE else ~bad
     return float(agree[fg].float().mean())
 
 

@@ -59,7 +59,7 @@ def visible_gaussians(cloud: GaussianCloud, camera: Camera) -> Tensor:
         u = (camera.fx * homo[:, 0] / z.clamp_min(1e-6) + camera.cx).floor().long()
         v = (camera.fy * homo[:, 1] / z.clamp_min(1e-6) + camera.cy).floor().long()
         inside = (z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-        ok = inside & (cloud.opacities > 0.5)
+        ok = inside & (cloud.opacities > 0.2)
         idx = ok.nonzero()[:, 0]
         d = depth[v[idx], u[idx]]
         a = out.alpha[0, v[idx], u[idx]]

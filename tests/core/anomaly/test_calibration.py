@@ -104,8 +104,16 @@ def test_pose_agreement_is_one_for_identical_images():
     assert math.isclose(pose_agreement(torch.ones(3, 4, 4), torch.ones(3, 4, 4)), 1.0)
 
 
-def test_tiny_model_calibration_separates_normals_and_pseudo_defects(model):
+def test_training_calibration_reports_expected_recall_and_uncertain(model):
     cal = model.metadata["calibration"]
+    assert cal["statistic"].startswith("robust") and 0.3 <= cal["uncertain_below"] <= 0.95
+    assert set(cal["expected_recall"]) <= set(KINDS) and cal["pseudo_defects"]
+
+
+def test_pseudo_calibration_keeps_its_operating_point(model):
+    from core.anomaly import calibrate
+
+    cal = calibrate(Detector(model), model.holdout_views, statistic="pseudo")
     assert cal["statistic"].startswith("pseudo")
     normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"])
                if a >= cal["uncertain_below"]]
