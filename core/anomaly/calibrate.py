@@ -159,10 +159,10 @@ def calibrate(detector, views: list[View], *, statistic: str = "robust", shifts:
     sure = [a >= uncertain_below for a in n_agree]  # the normals whose pose was found
     n_sure = [s for s, ok in zip(n_scores, sure) if ok] or n_scores
     defects = []
+    cloud = detector.cloud.to("cpu")
     for v in views:  # pseudo-defects: expected recall and report, whatever the statistic
         for kind in KINDS:
-            pd = pseudo_defect(detector.cloud.to("cpu"), v.camera.scaled(*size), v.image,
-                               kind, rng)
+            pd = pseudo_defect(cloud, v.camera.scaled(*size), v.image, kind, rng)
             if pd is None:
                 continue
             t, a = run(pd.image)

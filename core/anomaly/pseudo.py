@@ -23,7 +23,7 @@ from torch import Tensor
 
 from ..geometry.camera import Camera
 from ..splat.cloud import GaussianCloud, rgb_to_sh
-from ..splat.raster import render
+from ..splat.raster import RenderOutput, render
 
 KINDS = ("Burrs", "Missing", "Stains")
 RADIUS_RANGE = (0.06, 0.16)  # defect ball radius, as a share of the object's radius
@@ -48,11 +48,14 @@ class PseudoDefect:
         return float(self.mask.float().mean())
 
 
-def visible_gaussians(cloud: GaussianCloud, camera: Camera) -> Tensor:
+def visible_gaussians(cloud: GaussianCloud, camera: Camera,
+                      out: RenderOutput | None = None) -> Tensor:
     """Indices of the fairly opaque Gaussians on the surface seen by ``camera`` (their
-    centre projects into the image and lies at the render's depth there)."""
+    centre projects into the image and lies at the render's depth there); ``out`` is the
+    cloud's render by ``camera`` when the caller has it already."""
     with torch.no_grad():
-        out = render(cloud, camera)
+        if out is None:
+            out = render(cloud, camera)
         depth = (out.depth[0] / out.alpha[0].clamp_min(1e-6))
         homo = torch.cat([cloud.means, torch.ones(len(cloud), 1)], 1) @ camera.world_to_cam.T
         z = homo[:, 2]
@@ -99,12 +102,14 @@ def pseudo_defect(cloud: GaussianCloud, camera: Camera, photo: Tensor, kind: str
                   rng: np.random.Generator, tries: int = 8) -> PseudoDefect | None:
     """A ``kind`` defect on ``cloud`` seen at the held-out view (``photo [3, H, W]`` taken
     by ``camera``), or ``None`` when no visible one could be drawn in ``tries``."""
-    surface = visible_gaussians(cloud, camera)
+    with torch.no_grad():
+        intact_out = render(cloud, camera)
+    surface = visible_gaussians(cloud, camera, intact_out)
     if surface.numel() == 0:
         return None
     extent = float((cloud.means - cloud.means.mean(0)).norm(dim=1).quantile(0.9))
+    intact = intact_out.image
     with torch.no_grad():
-        intact = render(cloud, camera).image
         for _ in range(tries):
             centre = cloud.means[surface[int(rng.integers(surface.numel()))]]
             radius = extent * float(rng.uniform(*RADIUS_RANGE))
