@@ -21,6 +21,7 @@ class SynthConfig:
     min_defect_fraction: float = 4e-4  # of the image's pixels, at least 4 pixels
     missing_threshold: float = 0.04  # |defective - intact| (max over RGB) in [0, 1]
     types: tuple[str, ...] = ("Burrs", "Missing", "Stains")
+    vary_look: bool = True  # each class its own lights and surface grain (core.synth.look)
 
     @staticmethod
     def cpu(**kw) -> SynthConfig:

@@ -166,7 +166,7 @@ def draw_defect(kind: str, creature: Creature, rng: np.random.Generator,
     base = np.asarray(creature.bricks[tag].rgb)
     if kind == "Burrs":
         spheres, boxes = [], []
-        r0 = rng.uniform(0.40, 0.70) * s
+        r0 = rng.uniform(0.30, 0.75) * s
         for k in range(random_int(rng, 1, 3)):
             r = r0 * (1.0 if k == 0 else rng.uniform(0.5, 0.85))
             off = np.zeros(3) if k == 0 else (rng.uniform(-0.9, 0.9) * t1
@@ -181,16 +181,16 @@ def draw_defect(kind: str, creature: Creature, rng: np.random.Generator,
         return Defect(kind, spheres=np.asarray(spheres, float).reshape(-1, 4),
                       boxes=np.asarray(boxes, float).reshape(-1, 6), rgb=tuple(map(float, rgb)))
     if kind == "Stains":
-        R = rng.uniform(0.45, 0.85) * s
+        R = rng.uniform(0.35, 0.90) * s
         balls = [[*p, R]]
         for _ in range(random_int(rng, 1, 3)):
             off = (rng.uniform(-0.8, 0.8) * t1 + rng.uniform(-0.8, 0.8) * t2) * R
             balls.append([*(p + off), R * rng.uniform(0.45, 0.8)])
         for _ in range(20):
             dirt = np.asarray(DIRT[int(rng.integers(len(DIRT)))])
-            mix = rng.uniform(0.6, 0.85)
+            mix = rng.uniform(0.4, 0.85)
             rgb = (1 - mix) * base + mix * dirt
-            if np.abs(rgb - base).max() > 0.22:
+            if np.abs(rgb - base).max() > 0.16:
                 break
         return Defect(kind, stain=np.asarray(balls, float), rgb=tuple(map(float, rgb)))
     raise ValueError(f"unknown defect kind {kind!r}")

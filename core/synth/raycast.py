@@ -1,8 +1,9 @@
 """The generator's own renderer, which knows nothing of Gaussians: exact ray casting of
 axis-aligned boxes, vertical cylinders and spheres (vectorised in numpy: every primitive is
 tested only against the rays inside its projected bounding rectangle), Lambertian shading
-under fixed world-space lights plus ambient (so colour does not depend on the view), no
-shadows, white background, anti-aliased by supersampling (box filter)."""
+under the class's world-space lights plus ambient and an optional albedo grain
+(:mod:`core.synth.look`; colour does not depend on the view), no shadows, white background,
+anti-aliased by supersampling (box filter)."""
 
 from __future__ import annotations
 
@@ -14,11 +15,7 @@ import numpy as np
 from ..geometry.camera import Camera
 from .creature import BURR
 from .defects import Scene
-
-# Lights in world space (z up): direction towards the light, intensity; plus ambient.
-LIGHTS = ((np.array([0.45, -0.55, 0.70]), 0.60), (np.array([-0.65, 0.45, 0.35]), 0.28),
-          (np.array([0.15, 0.35, -0.90]), 0.12))
-AMBIENT = 0.32
+from .look import Look
 
 
 @dataclass
@@ -137,8 +134,9 @@ def _hit_spheres(S, prim, o, d):
     return ok, t, n
 
 
-def ray_cast(scene: Scene, camera: Camera, ss: int = 3) -> RayImage:
-    """Ray cast ``scene`` from ``camera`` with ``ss x ss`` supersamples per pixel.
+def ray_cast(scene: Scene, camera: Camera, ss: int = 3, look: Look | None = None) -> RayImage:
+    """Ray cast ``scene`` from ``camera`` with ``ss x ss`` supersamples per pixel, lit and
+    textured by ``look`` (default: the first generator's rig, plain surfaces).
 
     Each primitive is tested only against the supersamples inside the bounding rectangle
     of its projected bounding box; the nearest hit per supersample wins."""
@@ -196,8 +194,9 @@ def ray_cast(scene: Scene, camera: Camera, ss: int = 3) -> RayImage:
         albedo = np.concatenate([scene.box_rgb, scene.cyl_rgb, scene.sph_rgb])[pid]
         tag = np.concatenate([scene.box_tag, scene.cyl_tag, scene.sph_tag])[pid]
         bad = tag == BURR
+        look = look or Look()
+        d = rays(pix) if len(scene.stain) or look.grain else None
         if len(scene.stain):
-            d = rays(pix)
             stained = np.zeros(len(t), bool)
             for cx, cy, cz, r in scene.stain:
                 px, py, pz = o[0] + t * d[0] - cx, o[1] + t * d[1] - cy, o[2] + t * d[2] - cz
@@ -205,10 +204,10 @@ def ray_cast(scene: Scene, camera: Camera, ss: int = 3) -> RayImage:
             stained &= ~bad
             albedo = np.where(stained[:, None], scene.stain_rgb[None], albedo)
             bad = bad | stained
-        nw = R @ nrm  # world-space normals [3, n]
-        shade = np.full(len(t), AMBIENT, f32)
-        for ldir, power in LIGHTS:
-            shade += power * np.maximum(0.0, (ldir / np.linalg.norm(ldir)) @ nw)
+        grain = None if d is None else look.albedo_factor([o[k] + t * d[k] for k in range(3)])
+        if grain is not None:
+            albedo = albedo * grain[:, None]
+        shade = look.shade(R @ nrm)  # world-space normals [3, n]
         rgb[pix] = np.clip(albedo * shade[:, None], 0.0, 1.0)
         hit[pix] = 1.0
         dfx[pix] = bad

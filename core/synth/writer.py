@@ -6,7 +6,9 @@ proportions with cylindrical studs on top) in several colours, fitted into a sph
 radius ~0.95 around the origin, world up = +z.
 
 The images come from the generator's own ray caster (:mod:`core.synth.raycast`), which
-knows nothing of Gaussians.
+knows nothing of Gaussians. Each class has its own light rig and surface grain
+(:mod:`core.synth.look`, drawn from ``default_rng([seed, i, 1])`` so that the objects
+and defects of a seed do not depend on it; ``vary_look=False``: the first version's rig).
 
 Cameras: training poses on a sphere (elevation rings x azimuths, like MAD-Sim's 14 x 15),
 test poses drawn at random on the same sphere and elevation band, all looking at the
@@ -50,8 +52,10 @@ from .cameras import random_camera, training_cameras
 from .config import SynthConfig
 from .creature import Brick, Creature, make_creature
 from .defects import build_scene, draw_defect
+from .look import Look, draw_look
 from .raycast import ray_cast
 
+GENERATOR_VERSION = 2  # 2: a look per class, wider defect sizes and contrasts
 NAMES = ("Brickling", "Studworm", "Blockhound", "Plinkbeast", "Stackroo", "Tilebird",
          "Clicklizard", "Snapmoth", "Bumpgoat", "Knobcrab", "Pegfox", "Cubeowl",
          "Slabrex", "Nubsnail", "Tenonbat", "Dowelboar", "Lugtoad", "Rivetyak",
@@ -87,10 +91,14 @@ def generate_class(out: str | Path, index: int, seed: int = 0,
     creature = make_creature(rng, config.object_radius)
     intact = build_scene(creature)
     ss = config.ss
+    look = draw_look(np.random.default_rng([seed, index, 1])) if config.vary_look else Look()
+
+    def cast(scene, cam):
+        return ray_cast(scene, cam, ss, look)
 
     frames = []
     for i, cam in enumerate(training_cameras(config)):
-        _png(root / "train" / "good" / f"{i}.png", ray_cast(intact, cam, ss).rgb)
+        _png(root / "train" / "good" / f"{i}.png", cast(intact, cam).rgb)
         frames.append(_frame(f"train/good/{i}.png", cam))
     write_json_atomic(root / "transforms.json", {"camera_angle_x": config.fov_x, "frames": frames})
 
@@ -98,16 +106,16 @@ def generate_class(out: str | Path, index: int, seed: int = 0,
     for n in range(config.test_per_type):
         cam = random_camera(rng, config)
         name = f"test/good/{n}.png"
-        _png(root / name, ray_cast(intact, cam, ss).rgb)
+        _png(root / name, cast(intact, cam).rgb)
         test_frames.append(_frame(name, cam))
     for kind in config.types:
         for n in range(config.test_per_type):
             for attempt in range(200):  # noqa: B007 - reported below
                 cam = random_camera(rng, config)
                 defect = draw_defect(kind, creature, rng, facing=cam)
-                out = ray_cast(build_scene(creature, defect), cam, ss)
+                out = cast(build_scene(creature, defect), cam)
                 if kind == "Missing":
-                    ref = ray_cast(intact, cam, ss)
+                    ref = cast(intact, cam)
                     mask = np.abs(out.rgb - ref.rgb).max(-1) > config.missing_threshold
                 else:
                     mask = out.defect >= 0.5
@@ -124,12 +132,19 @@ def generate_class(out: str | Path, index: int, seed: int = 0,
     write_json_atomic(root / "test_poses.json", {"camera_angle_x": config.fov_x, "frames": test_frames})
     cfg = asdict(config)
     write_json_atomic(root / "synth.json", {
-        "generator": "core.synth", "seed": seed, "class_index": index, "config": cfg,
+        "generator": "core.synth", "generator_version": GENERATOR_VERSION, "seed": seed,
+        "class_index": index, "config": cfg,
         "kind": creature.kind, "scale": creature.scale, "yaw": creature.yaw,
-        "centre": creature.centre,
+        "centre": creature.centre, "look": look.to_dict(),
         "bricks": [[b.x, b.y, b.z, b.w, b.d, list(b.rgb)] for b in creature.bricks],
         "defects": defects})
     return root
+
+
+def load_look(class_dir: str | Path) -> Look:
+    """The look of a generated class (the first version's rig for classes without one)."""
+    meta = json.loads((Path(class_dir) / "synth.json").read_text())
+    return Look.from_dict(meta["look"]) if "look" in meta else Look()
 
 
 def load_creature(class_dir: str | Path) -> Creature:

@@ -3,6 +3,7 @@
 import hashlib
 import json
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -18,13 +19,14 @@ from core.synth import (
     draw_defect,
     generate_class,
     load_creature,
+    load_look,
     make_creature,
     ray_cast,
     rings_for,
     training_cameras,
 )
 from core.synth.creature import BURR
-from core.synth.raycast import AMBIENT, LIGHTS
+from core.synth.look import AMBIENT, LIGHTS, Look, draw_look
 
 TINY = SynthConfig(size=40, train_views=8, test_per_type=2)
 
@@ -45,7 +47,7 @@ def _scene(boxes=(), cyls=(), spheres=(), rgb=(0.8, 0.2, 0.1)) -> Scene:
 
 def _shade(normal, rgb):
     n = np.asarray(normal, float)
-    light = AMBIENT + sum(p * max(0.0, n @ (d / np.linalg.norm(d))) for d, p in LIGHTS)
+    light = AMBIENT + sum(p * max(0.0, n @ (np.asarray(d) / np.linalg.norm(d))) for d, p in LIGHTS)
     return np.clip(np.asarray(rgb) * light, 0, 1)
 
 
@@ -165,7 +167,8 @@ def test_class_layout_and_cameras_round_trip(tiny_class):
     img = cv2.imread(str(d / "train" / "good" / "0.png"), cv2.IMREAD_UNCHANGED)
     assert img.shape == (40, 40, 3)
     # synth.json gives the object back exactly
-    again = ray_cast(build_scene(load_creature(d)), training_cameras(TINY)[0], TINY.ss).rgb
+    again = ray_cast(build_scene(load_creature(d)), training_cameras(TINY)[0], TINY.ss,
+                     load_look(d)).rgb
     assert np.array_equal((np.clip(again, 0, 1) * 255 + 0.5).astype(np.uint8), img[:, :, ::-1])
 
 
@@ -183,7 +186,7 @@ def test_masks_are_visible_defects_on_the_object(tiny_class):
         img = cv2.imread(str(d / fr["file_path"]))[:, :, ::-1] / 255.0
         assert mask.sum() >= TINY.min_defect_px
         cam = Camera.from_nerf(fr["transform_matrix"], poses["camera_angle_x"], 40, 40)
-        ref = ray_cast(intact, cam, TINY.ss)
+        ref = ray_cast(intact, cam, TINY.ss, load_look(d))
         if kind == "Missing":  # where the brick was: on the intact object, image changed
             assert (ref.alpha[mask] > 0).all()
             assert (np.abs(img - ref.rgb).max(-1)[mask] > 0.02).all()
@@ -191,6 +194,27 @@ def test_masks_are_visible_defects_on_the_object(tiny_class):
             assert (img[mask].min(-1) < 0.99).mean() > 0.9
         if kind == "Stains":  # the same geometry, a different colour
             assert (np.abs(img - ref.rgb).max(-1)[mask] > 0.05).mean() > 0.8
+
+
+def test_each_class_has_its_own_look_and_a_grain_varies_the_albedo(tmp_path):
+    looks = [draw_look(np.random.default_rng([s, 0, 1])) for s in range(12)]
+    assert len({lk.lights for lk in looks}) == 12
+    assert 0 < sum(lk.grain > 0 for lk in looks) < 12  # some plain, some grained
+    assert all(0.22 <= lk.ambient <= 0.42 for lk in looks)
+    assert Look.from_dict(looks[3].to_dict()) == looks[3]
+    cam = Camera.look_at([0, -4, 0], [0, 0, 0], [0, 0, 1], 0.6, 64, 64)
+    cube = _scene(boxes=[[-0.5, -0.5, -0.5, 0.5, 0.5, 0.5]])
+    plain = ray_cast(cube, cam, ss=2).rgb[24:40, 24:40]
+    grained = ray_cast(cube, cam, ss=2, look=Look(grain=0.2, grain_frequency=9.0,
+                                                  grain_phase=(0.3, 0.0, 1.1))).rgb[24:40, 24:40]
+    assert np.ptp(plain[..., 0]) < 1e-6  # a flat face under directional light: one colour
+    assert np.ptp(grained[..., 0]) > 0.05  # the grain mottles it
+    # the look is written with the class and is the first version's rig when switched off
+    d = generate_class(tmp_path, 0, seed=7, config=TINY)
+    assert load_look(d) == draw_look(np.random.default_rng([7, 0, 1]))
+    e = generate_class(tmp_path / "flat", 0, seed=7,
+                       config=replace(TINY, vary_look=False))
+    assert load_look(e) == Look()
 
 
 def _digest(folder):
