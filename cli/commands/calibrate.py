@@ -18,9 +18,10 @@ from ..main import existing_path
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", type=existing_path, help="model directory")
-    p.add_argument("--statistic", default="robust", choices=["robust", "pseudo"],
-                   help="robust (default): median + 6 robust sigmas of the held-out scores; "
-                        "pseudo: highest F1 against synthetic 3D defects on the cloud")
+    p.add_argument("--statistic", default="pseudo", choices=["pseudo", "robust"],
+                   help="pseudo (default): highest F1 against synthetic 3D defects on the "
+                        "cloud, at most 5%% false alarms on the held-out views; robust: "
+                        "median + 6 robust sigmas of the held-out scores")
     p.add_argument("--margin", type=float, default=0.1,
                    help="robust: relative margin of the pixel threshold")
 

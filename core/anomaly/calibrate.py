@@ -13,13 +13,15 @@ From them:
 
 * term weights: each term of the anomaly map (RGB, each feature layer) divided by its mean
   over the normals, so that every term counts about equally;
-* thresholds, by ``statistic``: ``"robust"`` (the default) image threshold = median +
-  ``z`` x 1.4826 x MAD of the held-out scores, pixel threshold = (1 + margin) x the
-  ``pixel_quantile`` quantile of their map values (on an untuned 128 px class it gave
-  F1 0.966 and no false alarm, against 0.949 and one for ``"pseudo"``: docs/RESULTS.md);
-  ``"pseudo"``: the highest F1 between normals (with shifted copies) and pseudo-defects
-  with at most 5% false alarms on the normals (:func:`f1_threshold`), and the highest
-  pixel-level F1 against the pseudo-defect masks;
+* thresholds, by ``statistic``: ``"pseudo"`` (the default): the highest F1 between normals
+  (with shifted copies) and pseudo-defects with at most 5% false alarms on the normals
+  (:func:`f1_threshold`), and the highest pixel-level F1 against the pseudo-defect masks;
+  ``"robust"``: image threshold = median + ``z`` x 1.4826 x MAD of the held-out scores,
+  pixel threshold = (1 + margin) x the ``pixel_quantile`` quantile of their map values.
+  Chosen on two generated classes (seed 0, classes 00 and 01, the first generator): mean
+  F1 0.939, false alarms 5%, recall 90% for ``"pseudo"`` against 0.849, 0%, 75% for
+  ``"robust"`` (too conservative: it never sees a defect); reported on classes never tuned
+  on in docs/RESULTS.md;
 * expected recall per defect kind and size, at the image threshold;
 * ``uncertain_below``: the median pose agreement
   (:func:`core.anomaly.detect.pose_agreement`) of the normals less 4 robust sigmas (at
@@ -50,6 +52,13 @@ SIZE_BUCKETS = ((0.005, "under 0.5% of the image"), (0.02, "0.5-2% of the image"
 MAX_FALSE_ALARM = 0.05  # the operating point: at most this share of calibration normals
 UNCERTAIN_Z = 4.0  # uncertain below median - max(z robust sigmas, 0.1) of normal agreement
 UNCERTAIN_RANGE = (0.3, 0.95)
+
+
+def false_alarm_budget(n_normals: int) -> float:
+    """Share of the calibration normals the image threshold may call anomalous:
+    :data:`MAX_FALSE_ALARM`, but at least one image, so that with few held-out views one
+    badly fitted view does not set the threshold on its own."""
+    return max(MAX_FALSE_ALARM, 1.0 / max(n_normals, 1))
 
 
 def robust_threshold(scores: list[float], z: float = 6.0) -> float:
@@ -112,7 +121,7 @@ def _pixel_f1_threshold(maps: list[Tensor], masks: list[Tensor], normals: list[T
     return best
 
 
-def calibrate(detector, views: list[View], *, statistic: str = "robust", shifts: int = 1,
+def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts: int = 1,
               seed: int = 0, margin: float = 0.1, pixel_quantile: float = 0.999,
               z: float = 6.0, progress: Callable[[str], None] | None = None) -> dict:
     """Run ``detector`` (a :class:`core.anomaly.Detector`) on calibration images made from
@@ -188,8 +197,11 @@ def calibrate(detector, views: list[View], *, statistic: str = "robust", shifts:
                                 " (no visible pseudo-defect could be drawn on the cloud)"))
     else:
         confident = [d for d in defects if d["agreement"] >= uncertain_below] or defects
-        image_threshold = f1_threshold(n_sure, [d["score"] for d in confident],
-                                       MAX_FALSE_ALARM)
+        f1_thr = f1_threshold(n_sure, [d["score"] for d in confident],
+                              false_alarm_budget(len(n_sure)))
+        cap = robust_threshold(n_sure, z)
+        image_threshold = min(f1_thr, cap)
+        cal.update(f1_threshold=f1_thr, robust_threshold=cap)
         n_small = [resize_map(m, size[::-1]).cpu() for m, ok in zip(n_maps, sure) if ok]
         pixel_threshold = _pixel_f1_threshold([d["map"] for d in confident],
                                               [d["mask"] for d in confident], n_small, rng)
@@ -197,7 +209,8 @@ def calibrate(detector, views: list[View], *, statistic: str = "robust", shifts:
                    statistic=f"pseudo: image and pixel thresholds of the highest F1 between "
                              f"held-out normals (and shifted copies) and synthetic 3D defects "
                              f"on the product's cloud added to the held-out photos, with at "
-                             f"most {MAX_FALSE_ALARM:.0%} false alarms on the normals; images "
+                             f"most {false_alarm_budget(len(n_sure)):.0%} false alarms on the "
+                             f"normals, at most their median + {z} robust sigmas; images "
                              f"whose pose agreement is below {uncertain_below:.2f} are "
                              f"uncertain and left out")
     t = cal["image_threshold"]

@@ -106,21 +106,21 @@ def test_pose_agreement_is_one_for_identical_images():
 
 def test_training_calibration_reports_expected_recall_and_uncertain(model):
     cal = model.metadata["calibration"]
-    assert cal["statistic"].startswith("robust") and 0.3 <= cal["uncertain_below"] <= 0.95
+    assert cal["statistic"].startswith("pseudo") and 0.3 <= cal["uncertain_below"] <= 0.95
     assert set(cal["expected_recall"]) <= set(KINDS) and cal["pseudo_defects"]
 
 
 def test_pseudo_calibration_keeps_its_operating_point(model):
     from core.anomaly import calibrate
 
-    cal = calibrate(Detector(model), model.holdout_views, statistic="pseudo")
+    cal = calibrate(Detector(model), model.holdout_views)  # the default
     assert cal["statistic"].startswith("pseudo")
     normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"])
                if a >= cal["uncertain_below"]]
     defects = [d["score"] for d in cal["pseudo_defects"]
                if d["agreement"] >= cal["uncertain_below"]]
     t = cal["image_threshold"]
-    assert np.mean(np.asarray(normals) > t) <= 0.05 + 1e-9  # the operating point
+    assert np.sum(np.asarray(normals) > t) <= max(1, 0.05 * len(normals))  # the operating point
     assert np.median(normals) < t  # above the bulk of the normals
     # the threshold is the lowest one the false-alarm budget allows, or one that catches
     # some pseudo-defects: nothing between it and the next normal below would catch more
@@ -128,3 +128,13 @@ def test_pseudo_calibration_keeps_its_operating_point(model):
     assert not [d for d in defects if max(below) < d <= t]
     recall = {k: v["recall"] for k, v in cal["expected_recall"].items()}
     assert set(recall) <= set(KINDS) and all(0.0 <= r <= 1.0 for r in recall.values())
+
+
+def test_robust_calibration_is_median_plus_six_sigmas_of_the_views(model):
+    from core.anomaly import calibrate
+    from core.anomaly.calibrate import robust_threshold
+
+    cal = calibrate(Detector(model), model.holdout_views, statistic="robust")
+    assert cal["statistic"].startswith("robust")
+    assert cal["normals"] == cal["views"] == len(model.holdout_views)  # no shifted copies
+    assert cal["image_threshold"] == robust_threshold(cal["scores"])

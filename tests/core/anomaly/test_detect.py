@@ -7,8 +7,10 @@ from core.io import ProductModel
 
 def test_calibration_threshold_is_above_the_held_out_scores(tiny_model):
     cal = ProductModel.load(tiny_model).metadata["calibration"]
-    inliers = sorted(cal["scores"])[: len(cal["scores"]) - cal["outliers"]]
-    assert cal["image_threshold"] > max(inliers) and cal["outliers"] <= 1
+    sure = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"])
+            if a >= cal["uncertain_below"]]
+    assert cal["statistic"].startswith("pseudo")
+    assert sum(s > cal["image_threshold"] for s in sure) <= max(1.0, 0.05 * len(sure))
     assert cal["pixel_threshold"] > 0
     assert cal["views"] == len(ProductModel.load(tiny_model).holdout_views)
     assert cal["feature_distance"] == "cosine"
