@@ -112,6 +112,7 @@ def test_training_calibration_reports_expected_recall_and_uncertain(model):
 
 def test_pseudo_calibration_keeps_its_operating_point(model):
     from core.anomaly import calibrate
+    from core.anomaly.calibrate import robust_threshold
 
     cal = calibrate(Detector(model), model.holdout_views)  # the default
     assert cal["statistic"].startswith("pseudo")
@@ -119,13 +120,16 @@ def test_pseudo_calibration_keeps_its_operating_point(model):
                if a >= cal["uncertain_below"]]
     defects = [d["score"] for d in cal["pseudo_defects"]
                if d["agreement"] >= cal["uncertain_below"]]
-    t = cal["image_threshold"]
-    assert np.sum(np.asarray(normals) > t) <= max(1, 0.05 * len(normals))  # the operating point
-    assert np.median(normals) < t  # above the bulk of the normals
-    # the threshold is the lowest one the false-alarm budget allows, or one that catches
-    # some pseudo-defects: nothing between it and the next normal below would catch more
-    below = [s for s in normals if s <= t]
-    assert not [d for d in defects if max(below) < d <= t]
+    f1_t = cal["f1_threshold"]
+    assert np.sum(np.asarray(normals) > f1_t) <= max(1, 0.05 * len(normals))  # the budget
+    assert np.median(normals) < f1_t  # above the bulk of the normals
+    # the F1 threshold is the lowest one the false-alarm budget allows, or one that
+    # catches some pseudo-defects: nothing between it and the next normal below catches more
+    below = [s for s in normals if s <= f1_t]
+    assert not [d for d in defects if max(below) < d <= f1_t]
+    # the threshold in force: that one, capped by median + 6 robust sigmas of the normals
+    assert cal["image_threshold"] == min(f1_t, cal["robust_threshold"])
+    assert cal["robust_threshold"] == pytest.approx(robust_threshold(normals))
     recall = {k: v["recall"] for k, v in cal["expected_recall"].items()}
     assert set(recall) <= set(KINDS) and all(0.0 <= r <= 1.0 for r in recall.values())
 

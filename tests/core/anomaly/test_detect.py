@@ -10,7 +10,10 @@ def test_calibration_threshold_is_above_the_held_out_scores(tiny_model):
     sure = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"])
             if a >= cal["uncertain_below"]]
     assert cal["statistic"].startswith("pseudo")
-    assert sum(s > cal["image_threshold"] for s in sure) <= max(1.0, 0.05 * len(sure))
+    # the F1 threshold keeps to its false-alarm budget; the robust cap may lie lower
+    assert sum(s > cal["f1_threshold"] for s in sure) <= max(1.0, 0.05 * len(sure))
+    assert cal["image_threshold"] == min(cal["f1_threshold"], cal["robust_threshold"])
+    assert cal["image_threshold"] > sorted(sure)[len(sure) // 2]  # above the bulk
     assert cal["pixel_threshold"] > 0
     assert cal["views"] == len(ProductModel.load(tiny_model).holdout_views)
     assert cal["feature_distance"] == "cosine"
