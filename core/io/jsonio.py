@@ -12,12 +12,15 @@ from pathlib import Path
 
 def write_json_atomic(path: str | Path, obj, create_parent: bool = True) -> None:
     """Write ``obj`` as JSON to ``path`` so that a crash leaves the old file or the new one
-    (``FileNotFoundError`` when the folder is missing and ``create_parent`` is off)."""
+    (``FileNotFoundError`` when the folder is missing and ``create_parent`` is off). The
+    file gets the mode a plain ``open`` would give (0666 less the umask), so that other
+    processes sharing a store can read it."""
     path = Path(path)
     if create_parent:
         path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, shared_mode())
         with os.fdopen(fd, "w") as f:
             json.dump(obj, f, indent=2)
             f.flush()
@@ -29,6 +32,26 @@ def write_json_atomic(path: str | Path, obj, create_parent: bool = True) -> None
         except OSError:
             pass
         raise
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux tells (``os.umask`` sets
+    it for every thread while it reads)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def shared_mode(directory: bool = False) -> int:
+    """The mode ``open``/``mkdir`` would give: 0666 (0777 for a directory) less the umask."""
+    return (0o777 if directory else 0o666) & ~_umask()
 
 
 def utc_now() -> str:

@@ -32,7 +32,7 @@ from torch import Tensor
 from ..geometry.camera import Camera
 from ..splat.cloud import GaussianCloud
 from .images import read_image, write_png
-from .jsonio import write_json_atomic
+from .jsonio import shared_mode, write_json_atomic
 from .views import View
 
 FORMAT_VERSION = 1
@@ -56,6 +56,7 @@ class ProductModel:
         directory = Path(directory)
         directory.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+        tmp.chmod(shared_mode(directory=True))  # mkdtemp's 0700: readable by the store's users
         try:
             self._write(tmp)
             old = None
