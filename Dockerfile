@@ -54,8 +54,8 @@ COPY service ./service
 COPY cli ./cli
 COPY openapi ./openapi
 # every other dependency at the version the project was tested with (constraints.txt)
-RUN pip install -c constraints.txt . \
-    && python -c "import core, cli.main, service.main, cv2, kornia, torch; print(torch.__version__)"
+RUN pip install -c constraints.txt ".[distributed]" \
+    && python -c "import core, cli.main, service.main, celery, cv2, kornia, torch; print(torch.__version__)"
 
 RUN useradd --system --uid 10001 --home-dir /var/lib/splatpose splatpose \
     && mkdir -p /var/lib/splatpose/models /var/lib/splatpose/jobs \
@@ -73,6 +73,9 @@ EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
     CMD python -c "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/v2/health/live', timeout=4).status == 200 else 1)"
 
-# one server process: the job queue and the loaded detectors live in it (training runs in
-# worker processes it spawns); scale out with more containers, not uvicorn workers
+# Two roles from one image. `splatpose serve` (the default): the API; with the embedded
+# default (SPLATPOSE_JOB_ENGINE=local) it also runs the training jobs in processes it
+# spawns. Scaled out (compose.yaml): API replicas with SPLATPOSE_JOB_ENGINE=celery, and
+# training workers started with `splatpose worker`; scale with containers, not uvicorn
+# workers.
 CMD ["splatpose", "serve"]

@@ -47,6 +47,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("calibrate", "derive a model's thresholds again from its held-out views"),
     "bench": ("bench", "benchmarks: raster (renderer speed), mad (the MAD-style table)"),
     "serve": ("serve", "run the inspection service (HTTP API)"),
+    "worker": ("worker", "run training jobs from the Celery queue (job_engine=celery)"),
     "demo": ("demo", "generate a product, train it through the API, inspect two images"),
 }
 
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="torch intra-op threads (default: torch's choice)")
     sub = _subparsers(parser)
     chosen = next((a for a in argv if a in COMMANDS), None)
-    if chosen in ("serve", "demo"):
+    if chosen in ("serve", "demo", "worker"):
         # training workers and detections share the cores: OpenMP's default spin-waiting
         # then stalls every multi-threaded torch op (set before torch is imported)
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -18,8 +18,8 @@ from core import __version__
 
 from .api import errors
 from .api.middleware import RequestContextMiddleware
-from .api.routes import detect, docs, health, jobs, models
-from .api.schemas import Problem
+from .api.routes import detect, docs, health, jobs, models, oip
+from .api.schemas import InferenceError, InferenceRequest, Problem
 from .domain.jobs import JobManager, JobStore
 from .domain.load import DetectionLoad
 from .domain.registry import ModelRegistry
@@ -47,7 +47,9 @@ TAGS = [
                                       "delete, download the Gaussian cloud."},
     {"name": "jobs", "description": "Training jobs: status, progress, cancellation."},
     {"name": "detect", "description": "Inspect an image."},
-    {"name": "health", "description": "Liveness, readiness and Prometheus metrics."},
+    {"name": "inference protocol", "description": "The Open Inference Protocol (KServe v2): "
+                                                  "health, model metadata, inference."},
+    {"name": "health", "description": "Prometheus metrics."},
 ]
 
 
@@ -57,6 +59,8 @@ def body_limit(settings: Settings):
             return settings.max_upload_bytes
         if method == "POST" and path.rstrip("/").endswith("/detect"):
             return settings.max_image_bytes
+        if method == "POST" and path.rstrip("/").endswith("/infer"):  # base64 in JSON
+            return settings.max_image_bytes * 4 // 3 + 65536
         return 1024 * 1024
 
     return limit
@@ -65,7 +69,8 @@ def body_limit(settings: Settings):
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     metrics = Metrics()
-    registry = ModelRegistry(settings.model_dir, settings.device, settings.serialize_per_model)
+    registry = ModelRegistry(settings.model_dir, settings.device, settings.serialize_per_model,
+                             settings.max_loaded_models, settings.max_loaded_mb)
     store = JobStore(settings.job_dir)
     ready = threading.Event()
 
@@ -75,7 +80,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             threading.Thread(target=registry.preload, args=(entry,), daemon=True,
                              name=f"splatpose-load-{model_id}").start()
 
-    manager = JobManager(settings, store, on_model, registry.next_version)
+    if settings.job_engine == "celery":
+        from .domain.celery_jobs import CeleryJobManager
+
+        manager = CeleryJobManager(settings, store, registry.next_version)
+    else:
+        manager = JobManager(settings, store, on_model, registry.next_version)
     metrics.watch(manager.counts, registry.count, registry.loaded_count)
 
     @asynccontextmanager
@@ -98,9 +108,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             threading.Thread(target=preload, daemon=True, name="splatpose-preload").start()
         else:
             ready.set()
+        stop_refresh = threading.Event()
+        threading.Thread(target=_refresh_loop, args=(registry, settings.store_poll_s,
+                                                     stop_refresh),
+                         daemon=True, name="splatpose-store-refresh").start()
         try:
             yield
         finally:
+            stop_refresh.set()
             await asyncio.to_thread(manager.stop)
             ready.clear()
 
@@ -115,8 +130,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
     app.add_middleware(RequestContextMiddleware, metrics=metrics,
                        body_limit=body_limit(settings))
-    for module in (models, jobs, detect, health):
-        app.include_router(module.router)
+    for router in (models.router, jobs.router, detect.router, oip.router, oip.models_router,
+                   health.router):
+        app.include_router(router)
     docs.install(app)
 
     def openapi() -> dict:
@@ -125,13 +141,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                  description=app.description, routes=app.routes,
                                  tags=app.openapi_tags)
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            components["Problem"] = Problem.model_json_schema(
-                ref_template="#/components/schemas/{model}")
+            for doc in (Problem, InferenceError, InferenceRequest):
+                for name, sub in doc.model_json_schema(
+                        ref_template="#/components/schemas/{model}").pop("$defs", {}).items():
+                    components.setdefault(name, sub)
+                components[doc.__name__] = doc.model_json_schema(
+                    ref_template="#/components/schemas/{model}")
+                components[doc.__name__].pop("$defs", None)
             app.openapi_schema = schema
         return app.openapi_schema
 
     app.openapi = openapi
     return app
+
+
+def _refresh_loop(registry: ModelRegistry, every_s: float, stop: threading.Event) -> None:
+    """Re-read the model store every ``every_s`` seconds (other replicas write to it)."""
+    while not stop.wait(every_s):
+        try:
+            registry.refresh()
+        except Exception:  # noqa: BLE001 - the loop must survive a store hiccup
+            log.exception("model store refresh failed")
 
 
 def reconcile(registry: ModelRegistry, manager: JobManager, settings: Settings) -> int:

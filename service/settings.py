@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -53,8 +54,30 @@ class Settings(BaseSettings):
                                               "before it is terminated")
     job_timeout_s: float = Field(0.0, ge=0,
                                  description="fail a training job that runs longer (0: never)")
+    job_engine: Literal["local", "celery"] = Field(
+        "local", description="local: training processes of this server, job records in "
+                             "job_dir; celery: training on Celery workers (`splatpose "
+                             "worker`) through broker_url, job records in Redis, staged "
+                             "uploads in job_dir (a path every host shares)")
+    broker_url: str = Field("redis://127.0.0.1:6379/0",
+                            description="celery engine: the Redis broker and record store")
+    heartbeat_s: float = Field(2.0, gt=0, description="celery engine: how often a worker "
+                                                       "reports that it is alive")
+    worker_lost_s: float = Field(30.0, gt=0, description="celery engine: a running job "
+                                                          "whose worker has not reported for "
+                                                          "this long fails (its worker died)")
     device: str = Field("cpu", description="torch device for training and detection")
-    preload: bool = Field(True, description="load every model's detector at start-up")
+    preload: bool = Field(True, description="load every model's detector at start-up (at "
+                                            "most max_loaded_models of them)")
+    max_loaded_models: int = Field(20, ge=0, description="most detectors in memory at once; "
+                                                          "the least recently used is dropped "
+                                                          "(0: no bound)")
+    max_loaded_mb: float = Field(0.0, ge=0, description="most MiB of detector tensors in "
+                                                        "memory at once (0: no bound)")
+    store_poll_s: float = Field(2.0, gt=0, description="how often the model list is "
+                                                       "re-read from the (possibly shared) "
+                                                       "store; a model in use is checked "
+                                                       "before each detection")
     keep_uploads: bool = Field(False, description="keep staged training data after a job")
     host: str = Field("127.0.0.1", description="`splatpose serve` bind address")
     port: int = Field(8000, description="`splatpose serve` port")

@@ -3,6 +3,7 @@
 ``raster``: the rasterizer's speed and memory on a compact object-centred scene.
 ``mad``: train and evaluate every class of a MAD-layout root; the MAD-style table.
 ``load``: clients hammering ``POST /detect`` of a service on loopback, round after round.
+``store``: a store of many products under a memory bound (:mod:`service.storebench`).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def _ints(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("benchmark", choices=["raster", "mad", "load"], help="which benchmark")
+    parser.add_argument("benchmark", choices=["raster", "mad", "load", "store"],
+                        help="which benchmark")
     parser.add_argument("--json", action="store_true", help="raster: print one JSON object")
     g = parser.add_argument_group("raster")
     g.add_argument("--runs", type=positive_int, default=5,
@@ -73,6 +75,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ld.add_argument("--url", help="load: an already running service (loopback) instead")
     ld.add_argument("--model-id", help="load: with --url, the model to detect with")
     ld.add_argument("--pid", type=positive_int, help="load: with --url, the server's pid (for RSS)")
+    st = parser.add_argument_group("store (also --model-dir, --image)")
+    st.add_argument("--products", type=positive_int, default=200,
+                    help="store: copies of the model in the store")
+    st.add_argument("--max-loaded", type=positive_int, default=20,
+                    help="store: most detectors in memory")
+    st.add_argument("--detections", type=positive_int, default=40,
+                    help="store: detections spread over all products, then as many on the "
+                         "loaded ones")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,6 +96,16 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.benchmark == "load":
         return _load(args)
+    if args.benchmark == "store":
+        from service.storebench import bench_store
+
+        if not args.load_model or not args.image:
+            raise UserError("bench store needs --model-dir MODEL and --image PNG")
+        result = bench_store(args.load_model, Path(args.image).read_bytes(),
+                             products=args.products, max_loaded=args.max_loaded,
+                             detections=args.detections, threads=args.bench_threads, log=log)
+        print(json.dumps(result))
+        return 0
     if not args.data_root:
         raise UserError("bench mad needs DATA_ROOT, a folder of MAD-layout classes")
     root = Path(args.data_root)

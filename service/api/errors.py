@@ -81,6 +81,20 @@ def problem_response(request: Request, status: int, detail: str, *, title: str |
                         status_code=status, headers=headers, media_type=PROBLEM_JSON)
 
 
+OIP_PREFIX = "/v2/"  # the Open Inference Protocol's paths answer errors its own way
+
+
+def error_response(request: Request, status: int, detail: str, *, title: str | None = None,
+                   kind: str | None = None, headers: dict[str, str] | None = None,
+                   extra: dict | None = None) -> JSONResponse:
+    """A problem document, or under ``/v2/`` the Open Inference Protocol's error body
+    ``{"error": "<message>"}`` (with the same status and headers)."""
+    if request.url.path.startswith(OIP_PREFIX):
+        return JSONResponse({"error": detail}, status_code=status, headers=headers)
+    return problem_response(request, status, detail, title=title, kind=kind, headers=headers,
+                            extra=extra)
+
+
 def _location(loc) -> str:
     parts = [str(p) for p in loc if p not in ("body", "query", "path", "header")]
     return ".".join(parts) or "request"
@@ -110,12 +124,12 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(domain.DomainError)
     async def _domain(request: Request, exc: domain.DomainError):
         p = domain_problem(exc)
-        return problem_response(request, p.status, p.detail, title=p.title, kind=p.kind,
+        return error_response(request, p.status, p.detail, title=p.title, kind=p.kind,
                                 headers=p.headers, extra=p.extra)
 
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem):
-        return problem_response(request, exc.status, exc.detail, title=exc.title,
+        return error_response(request, exc.status, exc.detail, title=exc.title,
                                 kind=exc.kind, headers=exc.headers, extra=exc.extra)
 
     @app.exception_handler(RequestValidationError)
@@ -129,7 +143,7 @@ def install(app: FastAPI) -> None:
                 errors.append({"field": _location(e.get("loc", ())),
                                "message": e.get("msg", "")})
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors) or "invalid request"
-        return problem_response(request, 422, detail, title="Invalid input",
+        return error_response(request, 422, detail, title="Invalid input",
                                 kind="invalid-input", extra={"errors": errors})
 
     @app.exception_handler(StarletteHTTPException)
@@ -144,7 +158,7 @@ def install(app: FastAPI) -> None:
                                     for r in request.app.router.routes))
             headers["Allow"] = ", ".join(allowed)
             detail = f"{request.method} is not allowed here; allowed: {headers['Allow']}"
-        return problem_response(request, exc.status_code, detail, headers=headers)
+        return error_response(request, exc.status_code, detail, headers=headers)
 
 
 # What the OpenAPI document says an error looks like.
@@ -155,4 +169,14 @@ def responses(*codes: int) -> dict:
     """``responses=`` for a route: each code answered with a problem document."""
     return {code: {"description": HTTPStatus(code).phrase,
                    "content": {PROBLEM_JSON: {"schema": PROBLEM_SCHEMA_REF}}}
+            for code in codes}
+
+
+OIP_ERROR_SCHEMA_REF = {"$ref": "#/components/schemas/InferenceError"}
+
+
+def oip_responses(*codes: int) -> dict:
+    """``responses=`` for an Open Inference Protocol route: ``{"error": "..."}`` bodies."""
+    return {code: {"description": HTTPStatus(code).phrase,
+                   "content": {"application/json": {"schema": OIP_ERROR_SCHEMA_REF}}}
             for code in codes}

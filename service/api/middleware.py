@@ -19,7 +19,7 @@ import uuid
 from collections.abc import Callable
 
 from ..telemetry import Metrics
-from .errors import PROBLEM_JSON, Problem, problem_body, too_large
+from .errors import OIP_PREFIX, PROBLEM_JSON, Problem, problem_body, too_large
 
 log = logging.getLogger("splatpose.service")
 _SANE_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
@@ -118,10 +118,14 @@ class RequestContextMiddleware:
 
     @staticmethod
     async def _problem(send, scope, rid: str, problem: Problem) -> None:
-        body = json.dumps(problem_body(problem.status, problem.detail, title=problem.title,
-                                       kind=problem.kind, instance=scope["path"],
-                                       request_id=rid, extra=problem.extra)).encode()
-        headers = [(b"content-type", PROBLEM_JSON.encode()),
+        if scope["path"].startswith(OIP_PREFIX):  # the Open Inference Protocol's form
+            body, media = json.dumps({"error": problem.detail}).encode(), "application/json"
+        else:
+            body = json.dumps(problem_body(problem.status, problem.detail, title=problem.title,
+                                           kind=problem.kind, instance=scope["path"],
+                                           request_id=rid, extra=problem.extra)).encode()
+            media = PROBLEM_JSON
+        headers = [(b"content-type", media.encode()),
                    (b"content-length", str(len(body)).encode())]
         headers += [(k.lower().encode(), v.encode()) for k, v in problem.headers.items()]
         if problem.status == 413:

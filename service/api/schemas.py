@@ -71,6 +71,10 @@ class Job(BaseModel):
     eta_s: Optional[float] = Field(None, description="estimated seconds to completion")
     error: Optional[str] = None
     cancel_requested: bool = False
+    attempts: int = Field(0, description="times a worker started the job (more than 1: run "
+                                         "again after its worker was lost)")
+    worker: Optional[str] = Field(None, description="host:pid of the worker that runs or "
+                                                    "ran the job")
     views: int = Field(description="posed views in the upload")
     source: Literal["images", "archive"]
     config: JobConfig
@@ -203,6 +207,92 @@ class Detection(BaseModel):
     request_id: Optional[str] = None
 
 
-class Health(BaseModel):
-    status: Literal["live", "ready"]
-    models: Optional[int] = None
+class Live(BaseModel):
+    """The Open Inference Protocol's server-live answer."""
+
+    live: bool
+
+
+class Ready(BaseModel):
+    """The Open Inference Protocol's server-ready answer, with what this replica holds."""
+
+    ready: bool
+    models: int = Field(description="models in the store")
+    loaded_models: list[str] = Field(description="ids of the models whose detectors are in "
+                                                 "memory on this replica")
+
+
+# --- Open Inference Protocol (KServe v2) ----------------------------------------------------
+OipDatatype = Literal["BOOL", "UINT8", "UINT16", "UINT32", "UINT64", "INT8", "INT16", "INT32",
+                      "INT64", "FP16", "FP32", "FP64", "BYTES"]
+
+
+class InferenceError(BaseModel):
+    """An Open Inference Protocol error."""
+
+    error: str
+
+
+class ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class TensorMetadata(BaseModel):
+    name: str
+    datatype: OipDatatype
+    shape: list[int] = Field(description="-1 for a dimension of variable size")
+
+
+class ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[TensorMetadata]
+    outputs: list[TensorMetadata]
+
+
+class ModelReady(BaseModel):
+    name: str
+    ready: bool
+
+
+class RequestInput(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    shape: list[int]
+    datatype: OipDatatype
+    parameters: Optional[dict] = None
+    data: Optional[list] = Field(None, description="for BYTES in JSON: base64 strings; "
+                                                   "absent with the binary extension")
+
+
+class RequestOutput(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    parameters: Optional[dict] = None
+
+
+class InferenceRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: Optional[str] = None
+    parameters: Optional[dict] = None
+    inputs: list[RequestInput]
+    outputs: Optional[list[RequestOutput]] = None
+
+
+class ResponseOutput(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: OipDatatype
+    parameters: Optional[dict] = None
+    data: Optional[list] = None
+
+
+class InferenceResponse(BaseModel):
+    model_name: str
+    model_version: Optional[str] = None
+    id: Optional[str] = None
+    parameters: Optional[dict] = None
+    outputs: list[ResponseOutput]

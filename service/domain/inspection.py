@@ -46,6 +46,8 @@ class Inspection:
     mask_png: Optional[bytes]
     anomaly_map_png: Optional[bytes]
     timings: dict[str, float]  # seconds per stage
+    mask: Optional[np.ndarray] = None  # [h, w] bool at the decoded size (want_arrays)
+    anomaly_map: Optional[np.ndarray] = None  # [h, w] float32 at the decoded size
 
 
 DECODE_FACTOR = 4  # images are decoded at most this many times the model's working size
@@ -67,10 +69,11 @@ def encode_png(gray: np.ndarray) -> bytes:
 
 def inspect(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
             size: tuple[int, int], settings: Settings, *, want_map: bool, want_mask: bool,
-            waited: float) -> Inspection:
+            waited: float, want_arrays: bool = False) -> Inspection:
     """Inspect the image ``data`` (already checked: a complete PNG/JPEG within the limits,
     ``size = (width, height)`` from its header) with ``entry``'s detector; ``waited`` is the
-    time the request queued for a slot.
+    time the request queued for a slot. ``want_arrays``: also the raw map and mask at the
+    decoded size (at most :data:`DECODE_FACTOR` times the working size).
 
     Memory stays bounded whatever the image's size: it is shrunk to at most
     :data:`DECODE_FACTOR` times the model's working size while still 8-bit, detection runs
@@ -123,4 +126,5 @@ def inspect(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
         translation=[float(x) for x in torch.as_tensor(result.translation)],
         anomalous_fraction=anomalous_fraction, anomaly_map_max=vmax,
         mask_png=mask_png, anomaly_map_png=map_png,
-        timings={k: round(v, 6) for k, v in timings.items()})
+        timings={k: round(v, 6) for k, v in timings.items()},
+        mask=mask > 0 if want_arrays else None, anomaly_map=amap if want_arrays else None)

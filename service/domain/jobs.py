@@ -20,6 +20,7 @@ import logging
 import multiprocessing as mp
 import os
 import shutil
+import socket
 import threading
 import time
 import uuid
@@ -67,6 +68,8 @@ class JobRecord:
     eta_s: Optional[float] = None
     error: Optional[str] = None
     cancel_requested: bool = False
+    attempts: int = 0  # times a worker started it (more than 1: re-run after a lost worker)
+    worker: Optional[str] = None  # the host (and process) that runs or ran it
     created: str = field(default_factory=utc_now)
     started: Optional[str] = None
     finished: Optional[str] = None
@@ -83,6 +86,43 @@ class JobRecord:
         d = self.to_dict()
         d.pop("train_config")
         return d
+
+
+def apply_message(rec: JobRecord, msg) -> bool:
+    """Update ``rec`` from a worker's :class:`~service.domain.worker.Stage` or
+    :class:`~service.domain.worker.Progress`; returns whether it should be written now (a
+    stage) rather than with the next batch (progress)."""
+    if isinstance(msg, worker.Stage):
+        if not rec.cancel_requested:
+            rec.stage = msg.stage
+        floor = {"calibrating": 0.9, "saving": 0.97}.get(msg.stage)
+        if floor is not None:
+            rec.progress = max(rec.progress, floor)
+        return True
+    if isinstance(msg, worker.Progress):
+        rec.iteration = int(msg.iteration)
+        rec.iterations = int(msg.iterations)
+        frac = rec.iteration / max(rec.iterations, 1)
+        rec.progress = round(min(0.9, 0.02 + 0.88 * frac), 4)
+        rec.holdout_psnr = json_number(msg.holdout_psnr)
+        rec.gaussians = msg.gaussians
+        rec.elapsed_s = json_number(msg.elapsed_s, 2)
+        rec.eta_s = json_number(msg.eta_s, 1)
+        return False
+    raise TypeError(f"not a progress message: {msg!r}")
+
+
+def set_final(rec: JobRecord, status: str, error: Optional[str]) -> None:
+    """Put ``rec`` in its final ``status`` (succeeded, failed, cancelled)."""
+    rec.status = status
+    rec.error = error
+    rec.finished = utc_now()
+    rec.eta_s = 0.0 if status == "succeeded" else None
+    rec.stage = {"succeeded": "done"}.get(status, status)
+    if status == "succeeded":
+        rec.progress = 1.0
+    log.info("job %s (%s v%d): %s%s", rec.id, rec.product, rec.version, status,
+             f": {error}" if error else "")
 
 
 class JobStore:
@@ -374,27 +414,11 @@ class JobManager:
             self._handle(jid, run, msg)
 
     def _handle(self, jid: str, run: _Run, msg) -> None:
-        rec = self._records[jid]
-        if isinstance(msg, worker.Stage):
-            if not rec.cancel_requested:
-                rec.stage = msg.stage
-            floor = {"calibrating": 0.9, "saving": 0.97}.get(msg.stage)
-            if floor is not None:
-                rec.progress = max(rec.progress, floor)
-            self._mark(jid, urgent=True)
-        elif isinstance(msg, worker.Progress):
-            rec.iteration = int(msg.iteration)
-            rec.iterations = int(msg.iterations)
-            frac = rec.iteration / max(rec.iterations, 1)
-            rec.progress = round(min(0.9, 0.02 + 0.88 * frac), 4)
-            rec.holdout_psnr = json_number(msg.holdout_psnr)
-            rec.gaussians = msg.gaussians
-            rec.elapsed_s = json_number(msg.elapsed_s, 2)
-            rec.eta_s = json_number(msg.eta_s, 1)
-            self._mark(jid)
-        elif isinstance(msg, worker.Done):
+        if isinstance(msg, worker.Done):
             run.done = msg
             run.done_at = time.monotonic()
+        else:
+            self._mark(jid, urgent=apply_message(self._records[jid], msg))
 
     def _reap(self) -> None:
         now = time.monotonic()
@@ -454,17 +478,9 @@ class JobManager:
         self._cleanup_upload(jid)
 
     def _set_final(self, rec: JobRecord, status: str, error: Optional[str]) -> None:
-        rec.status = status
-        rec.error = error
-        rec.finished = utc_now()
-        rec.eta_s = 0.0 if status == "succeeded" else None
-        rec.stage = {"succeeded": "done"}.get(status, status)
-        if status == "succeeded":
-            rec.progress = 1.0
+        set_final(rec, status, error)
         self.store.save(rec)
         self._dirty.pop(rec.id, None)
-        log.info("job %s (%s v%d): %s%s", rec.id, rec.product, rec.version, status,
-                 f": {error}" if error else "")
 
     def _close(self, run: _Run) -> None:
         try:
@@ -503,6 +519,8 @@ class JobManager:
         writer.close()
         self._running[rec.id] = _Run(proc, reader, flag)
         rec.status, rec.stage, rec.started = "running", "starting", utc_now()
+        rec.attempts += 1
+        rec.worker = f"{socket.gethostname()}:{proc.pid}"
         self.store.save(rec)
 
     def _mark(self, jid: str, urgent: bool = False) -> None:

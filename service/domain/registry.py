@@ -2,9 +2,18 @@
 
 A model is a directory written by :meth:`core.io.model_dir.ProductModel.save` (atomically), named
 by its id. The registry reads every ``model.json`` at start-up; a model's detector
-(:class:`core.anomaly.Detector`) is loaded once, on first use or by the preload at start-up,
-and kept. Any directory with a ``model.json`` counts, so a model written by
+(:class:`core.anomaly.Detector`) is loaded on first use (or by the preload at start-up) and
+kept, at most ``max_models`` detectors and ``max_mb`` MiB of their tensors at once: beyond
+either bound the least recently used detector is dropped (a detection already running
+keeps its own reference). Any directory with a ``model.json`` counts, so a model written by
 ``splatpose train`` can be copied in; its product then defaults to the directory name.
+
+The store may be shared by several replicas (a shared file system path). A replica sees
+the others' changes without a restart: a model it does not know is read from the store
+when asked for; before a model is used, its ``model.json`` is checked (``stat``, at most
+every :data:`CHECK_S` seconds): gone means deleted (404 at once), changed means re-read (a
+threshold ``PATCH`` elsewhere is in force here from the next detection on); and
+:meth:`ModelRegistry.refresh` (every ``store_poll_s`` in the service) updates the listing.
 
 Threshold changes (``PATCH /models/{id}``) are kept in ``model.json`` under ``overrides``
 (``image_threshold``, ``pixel_threshold``, ``sensitivity``), apart from the
@@ -23,7 +32,9 @@ import logging
 import re
 import shutil
 import threading
+import time
 import uuid
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +47,26 @@ from .errors import BadInput, NotFound, UnusableModel
 log = logging.getLogger("splatpose.registry")
 ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 OVERRIDE_KEYS = ("image_threshold", "pixel_threshold", "sensitivity")
+CHECK_S = 0.25  # a model's model.json is stat'ed at most this often before it is used
+
+
+def _signature(path: Path) -> tuple[int, int] | None:
+    """``(mtime_ns, size)`` of ``path/model.json``; ``None`` when it is gone."""
+    try:
+        st = (path / "model.json").stat()
+    except OSError:
+        return None
+    return st.st_mtime_ns, st.st_size
+
+
+def detector_mb(det) -> float:
+    """MiB of the tensors a loaded detector holds: its cloud, the views' images and the
+    retrieval descriptors (the bulk of its memory)."""
+    model = det.model
+    tensors = list(model.cloud.tensors().values())
+    tensors += [v.image for v in [*model.train_views, *model.holdout_views]]
+    tensors += [t for t in model.extras.values() if hasattr(t, "element_size")]
+    return sum(t.element_size() * t.nelement() for t in tensors) / 2 ** 20
 
 
 class ModelGate:
@@ -85,6 +116,9 @@ class ModelEntry:
     load_error: Optional[str] = None
     load_lock: threading.Lock = field(default_factory=threading.Lock)
     gate: ModelGate = field(default_factory=ModelGate)
+    signature: tuple[int, int] | None = None  # of model.json when it was read
+    checked_at: float = 0.0  # time.monotonic() of the last check against the store
+    loaded_mb: float = 0.0
 
     @property
     def product(self) -> str:
@@ -108,12 +142,17 @@ class ModelEntry:
 
 
 class ModelRegistry:
-    def __init__(self, root: Path, device: str = "cpu", serialize_per_model: bool = False):
+    def __init__(self, root: Path, device: str = "cpu", serialize_per_model: bool = False,
+                 max_models: int = 0, max_mb: float = 0.0):
         self.root = Path(root)
         self.device = device
         self.serialize_per_model = serialize_per_model
+        self.max_models = max_models  # 0: no bound
+        self.max_mb = max_mb  # 0: no bound
         self._lock = threading.RLock()
         self._entries: dict[str, ModelEntry] = {}
+        self._loaded: OrderedDict[str, ModelEntry] = OrderedDict()  # least recent first
+        self.evictions = 0
 
     # --- the store -----------------------------------------------------------------------
     def scan(self, cleanup: bool = True) -> int:
@@ -132,9 +171,81 @@ class ModelRegistry:
                 found[d.name] = self._read(d)
         with self._lock:
             self._entries = found
+            self._loaded.clear()
         return len(found)
 
+    def refresh(self) -> dict[str, int]:
+        """Bring the registry in line with the store (other replicas write to it): new
+        model directories are added, vanished ones dropped, changed ``model.json`` files
+        re-read. Returns the counts of each."""
+        seen = {d.name for d in self.root.iterdir() if d.is_dir() and ID_PATTERN.match(d.name)
+                and not d.name.startswith(".")} if self.root.is_dir() else set()
+        with self._lock:
+            known = set(self._entries)
+        added = removed = changed = 0
+        for mid in sorted(seen - known):
+            if (self.root / mid / "model.json").exists():
+                self._adopt(mid)
+                added += 1
+        for mid in sorted(known):
+            with self._lock:
+                entry = self._entries.get(mid)
+            if entry is None:
+                continue
+            state = self._check(entry, force=True)
+            removed += state == "gone"
+            changed += state == "changed"
+        return {"added": added, "removed": removed, "changed": changed}
+
+    def _adopt(self, model_id: str) -> ModelEntry | None:
+        """Read a model another process wrote into the store (``None`` when it is not
+        there); a model already known is returned as it is."""
+        if not ID_PATTERN.match(model_id) or not (self.root / model_id / "model.json").exists():
+            return None
+        entry = self._read(self.root / model_id)
+        with self._lock:
+            return self._entries.setdefault(model_id, entry)
+
+    def _check(self, entry: ModelEntry, force: bool = False) -> str:
+        """Compare ``entry`` with the store: ``"same"``, ``"changed"`` (re-read; its detector
+        takes the new thresholds, or is reloaded when the calibration changed) or
+        ``"gone"`` (dropped from the registry)."""
+        now = time.monotonic()
+        if not force and now - entry.checked_at < CHECK_S:
+            return "same"
+        entry.checked_at = now
+        sig = _signature(entry.path)
+        if sig == entry.signature:
+            return "same"
+        if sig is None:
+            with self._lock:
+                if self._entries.get(entry.id) is entry:
+                    del self._entries[entry.id]
+                self._loaded.pop(entry.id, None)
+            entry.detector = None
+            log.info("model %s left the store (deleted elsewhere)", entry.id)
+            return "gone"
+        fresh = self._read(entry.path)
+        with entry.gate.exclusive(), entry.load_lock:
+            old_cal = entry.metadata.get("calibration")
+            entry.metadata, entry.error, entry.signature = fresh.metadata, fresh.error, fresh.signature
+            det = entry.detector
+            if det is not None:
+                if fresh.error or fresh.metadata.get("calibration") != old_cal:
+                    self._unload(entry)
+                else:
+                    det.apply_calibration(dict(old_cal or {}))
+                    try:
+                        if entry.overrides:
+                            det.set_thresholds(**entry.overrides)
+                        det.model.metadata["overrides"] = dict(entry.overrides)
+                    except ValueError:
+                        self._unload(entry)
+        log.info("model %s changed in the store: re-read", entry.id)
+        return "changed"
+
     def _read(self, d: Path) -> ModelEntry:
+        sig = _signature(d)
         try:
             meta = json.loads((d / "model.json").read_text())
             if not isinstance(meta, dict):
@@ -142,11 +253,12 @@ class ModelRegistry:
             for name in ("cloud.ply", "views.json"):
                 if not (d / name).is_file():
                     raise ValueError(f"{name} is missing")
-            return ModelEntry(d.name, d, meta, gate=self._gate())
+            return ModelEntry(d.name, d, meta, gate=self._gate(), signature=sig,
+                              checked_at=time.monotonic())
         except (OSError, ValueError) as exc:
             log.warning("model %s is unusable: %s", d.name, exc)
             return ModelEntry(d.name, d, {}, error=f"unreadable model directory: {exc}",
-                              gate=self._gate())
+                              gate=self._gate(), signature=sig, checked_at=time.monotonic())
 
     def _gate(self) -> ModelGate:
         return ModelGate(1 if self.serialize_per_model else None)
@@ -168,22 +280,28 @@ class ModelRegistry:
         return sorted(entries, key=lambda e: (e.product, e.version, e.id))
 
     def get(self, model_id: str) -> ModelEntry:
+        """The model ``model_id``, checked against the store (it may have been created,
+        changed or deleted by another replica)."""
         with self._lock:
             entry = self._entries.get(model_id)
         if entry is None:
+            entry = self._adopt(model_id)
+        if entry is None or self._check(entry) == "gone":
             raise _not_found(model_id)
         return entry
 
     def resolve(self, ref: str) -> ModelEntry:
         """A model id, or a product name (its newest usable version)."""
+        try:
+            return self.get(ref)
+        except NotFound:
+            pass
         with self._lock:
-            entry = self._entries.get(ref)
-            if entry is not None:
-                return entry
             usable = [e for e in self._entries.values() if e.product == ref and not e.error]
-        if not usable:
-            raise NotFound(f"no model or product named {ref!r}", kind="model-not-found")
-        return max(usable, key=lambda e: (e.version, e.created))
+        for e in sorted(usable, key=lambda e: (e.version, e.created), reverse=True):
+            if self._check(e) != "gone":
+                return e
+        raise NotFound(f"no model or product named {ref!r}", kind="model-not-found")
 
     def next_version(self, product: str) -> int:
         with self._lock:
@@ -196,12 +314,22 @@ class ModelRegistry:
 
     def loaded_count(self) -> int:
         with self._lock:
-            return sum(1 for e in self._entries.values() if e.detector is not None)
+            return len(self._loaded)
+
+    def loaded_ids(self) -> list[str]:
+        """Ids of the models whose detectors are in memory, least recently used first."""
+        with self._lock:
+            return list(self._loaded)
+
+    def loaded_mb(self) -> float:
+        with self._lock:
+            return sum(e.loaded_mb for e in self._loaded.values())
 
     def quarantine(self, model_id: str, dest: Path, reason: str) -> Path:
         """Take a model out of the store: its directory moves under ``dest``."""
         with self._lock:
             entry = self._entries.pop(model_id, None)
+            self._loaded.pop(model_id, None)
         if entry is None:
             raise _not_found(model_id)
         dest.mkdir(parents=True, exist_ok=True)
@@ -213,6 +341,7 @@ class ModelRegistry:
     def delete(self, model_id: str) -> None:
         with self._lock:
             entry = self._entries.pop(model_id, None)
+            self._loaded.pop(model_id, None)
         if entry is None:
             raise _not_found(model_id)
         trash = self.root / f".deleted-{model_id}-{uuid.uuid4().hex[:8]}"
@@ -227,10 +356,15 @@ class ModelRegistry:
         """The entry's detector, loaded on first use (once, however many callers)."""
         if entry.error:
             raise UnusableModel(f"model {entry.id} cannot be used: {entry.error}")
-        if entry.detector is not None:
-            return entry.detector
+        det = entry.detector
+        if det is not None:
+            with self._lock:
+                if entry.id in self._loaded:
+                    self._loaded.move_to_end(entry.id)
+            return det
         with entry.load_lock:
-            if entry.detector is None:
+            det = entry.detector
+            if det is None:
                 if entry.load_error:
                     raise UnusableModel(f"model {entry.id} cannot be used: "
                                         f"{entry.load_error}")
@@ -238,12 +372,40 @@ class ModelRegistry:
                 if entry.overrides:
                     det.set_thresholds(**entry.overrides)
                 entry.detector = det
-        return entry.detector
+                entry.loaded_mb = detector_mb(det)
+                self._admit(entry)
+        return det
+
+    def _admit(self, entry: ModelEntry) -> None:
+        """Count ``entry``'s detector as the most recently used; drop the least recently
+        used others while a bound is exceeded."""
+        with self._lock:
+            if self._entries.get(entry.id) is not entry:
+                return
+            self._loaded[entry.id] = entry
+            self._loaded.move_to_end(entry.id)
+            while len(self._loaded) > 1 and (
+                    (self.max_models and len(self._loaded) > self.max_models)
+                    or (self.max_mb and sum(e.loaded_mb for e in self._loaded.values())
+                        > self.max_mb)):
+                _, old = self._loaded.popitem(last=False)
+                old.detector = None
+                self.evictions += 1
+                log.info("model %s unloaded (least recently used; %d in memory)", old.id,
+                         len(self._loaded))
+
+    def _unload(self, entry: ModelEntry) -> None:
+        with self._lock:
+            self._loaded.pop(entry.id, None)
+        entry.detector = None
 
     def preload(self, entry: ModelEntry | None = None) -> None:
-        """Load the detector of ``entry``, or of every usable model (errors are logged,
-        not raised)."""
-        for e in [entry] if entry is not None else self.list():
+        """Load the detector of ``entry``, or of every usable model up to the memory
+        bounds (errors are logged, not raised)."""
+        entries = [entry] if entry is not None else self.list()
+        if entry is None and self.max_models:
+            entries = entries[:self.max_models]
+        for e in entries:
             if e.error:
                 continue
             try:
@@ -268,16 +430,20 @@ class ModelRegistry:
             self._check_registered(entry)
             if not entry.error:
                 det = entry.detector
-                if cleared or det is None:  # fresh from calibration, then the overrides
+                fresh = cleared or det is None
+                if fresh:  # from calibration, then the overrides
                     det = self._load(entry)
                 try:
                     if overrides:
                         det.set_thresholds(**overrides)
                 except ValueError as exc:
-                    entry.detector = None  # reloaded with the stored overrides next time
+                    self._unload(entry)  # reloaded with the stored overrides next time
                     raise BadInput(f"thresholds not accepted: {exc}",
                                    kind="invalid-thresholds") from exc
                 entry.detector = det
+                if fresh:
+                    entry.loaded_mb = detector_mb(det)
+                    self._admit(entry)
             meta = dict(entry.metadata)
             meta["overrides"] = overrides
             self._check_registered(entry)
@@ -286,6 +452,7 @@ class ModelRegistry:
             except FileNotFoundError:
                 raise _not_found(entry.id) from None
             entry.metadata = meta
+            entry.signature = _signature(entry.path)  # our own write is no change
             if entry.detector is not None:
                 entry.detector.model.metadata["overrides"] = dict(overrides)
 

@@ -145,6 +145,8 @@ def _run(spec: dict, send, should_stop):
         return "cancelled", "cancelled before the model was saved", Summary()
 
     send(Stage("saving"))
+    if should_stop():  # the stage message may have found the job cancelled or failed
+        return "cancelled", "cancelled before the model was saved", Summary()
     if os.getppid() != int(spec["parent_pid"]):  # never write a model nobody waits for
         return "failed", "the service that started the job is gone", Summary()
     model.metadata.update(spec["metadata"])

@@ -124,3 +124,13 @@ def test_demo_self_check_fails_on_a_wrong_verdict():
     ok, lines = verdict_check([("good.png", "normal", "normal"),
                                ("Missing.png", "anomalous", "normal")])  # threshold too high
     assert not ok and any("WRONG: Missing.png" in line for line in lines)
+
+
+def test_bench_store_keeps_the_memory_bound(tiny_model, tiny_class, capsys):
+    image = next((tiny_class / "test" / "good").glob("*.png"))
+    assert main(["bench", "store", "--model-dir", str(tiny_model), "--image", str(image),
+                 "--products", "5", "--max-loaded", "2", "--detections", "3"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["products"] == 5 and out["loaded_at_end"] == 2
+    assert out["evictions"] >= 3 and out["load_s_median"] > 0
+    assert out["detections_per_s_per_core"] > 0 and out["tensor_mb_per_model"] > 0

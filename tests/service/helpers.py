@@ -6,6 +6,10 @@ from __future__ import annotations
 import base64
 import io
 import json
+import os
+import socket
+import subprocess
+import sys
 import time
 import zipfile
 from pathlib import Path
@@ -97,3 +101,33 @@ def decode_png(b64: str) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_UNCHANGED)
 
 
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def serve(root: Path, env: dict | None = None, timeout: float = 90
+          ) -> tuple[subprocess.Popen, str]:
+    """``splatpose serve`` over ``root/models`` and ``root/jobs`` on a free loopback port,
+    once ready; ``env``: more environment (``SPLATPOSE_*`` settings)."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "serve", "--port", str(port),
+                             "--model-dir", str(root / "models"), "--job-dir",
+                             str(root / "jobs"), "--log-level", "warning"],
+                            env={**os.environ, "SPLATPOSE_TRAIN_THREADS": "1", **(env or {})})
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"the server exited with {proc.returncode}")
+        try:
+            if httpx.get(f"{url}/v2/health/ready", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.3)
+    proc.kill()
+    raise AssertionError("the server did not become ready")

@@ -3,18 +3,14 @@ it, no model appears later, and after a restart the earlier model answers the sa
 
 from __future__ import annotations
 
-import os
 import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from tests.service.helpers import zip_bytes
+from tests.service.helpers import serve, zip_bytes
 
 pytestmark = pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs Linux /proc")
 
@@ -38,27 +34,6 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
-
-
-def serve(root: Path) -> tuple[subprocess.Popen, str]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "serve", "--port", str(port),
-                             "--model-dir", str(root / "models"), "--job-dir",
-                             str(root / "jobs"), "--log-level", "warning"],
-                            env={**os.environ, "SPLATPOSE_TRAIN_THREADS": "1"})
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{url}/v2/health/ready", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
-    proc.kill()
-    raise AssertionError("the server did not become ready")
 
 
 def wait_status(http: httpx.Client, job_id: str, want, timeout: float = 180) -> dict:

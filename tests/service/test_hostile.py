@@ -157,7 +157,7 @@ def test_readiness_with_load_tells_the_truth(tmp_path):
         load.seconds = 3.0
         load.waiting, load.running = 6, 2  # 6 ahead for 2 slots: about 9 s
         r = c.get("/v2/health/ready?load=true")
-        assert is_problem(r, 503)["type"].endswith("overloaded")
+        assert r.status_code == 503 and "overloaded" in r.json()["error"]  # the protocol's form
         assert int(r.headers["retry-after"]) >= 9
         assert c.get("/v2/health/ready").status_code == 200  # the plain check: store loaded
 

@@ -36,23 +36,6 @@ from tests.service.helpers import (
 
 
 # --- fixtures -----------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory, synth_class) -> dict:
-    """One model trained through the API; the app is shut down afterwards, so each test
-    that uses it starts a new app over the same directories (a restart)."""
-    root = tmp_path_factory.mktemp("service")
-    with client(root) as c:
-        # 20 views: two are held out, and calibration runs a detection on each
-        r = upload(c, synth_class, views=20, transforms_as_text=True)
-        assert r.status_code == 202, r.text
-        job = r.json()
-        assert r.headers["location"] == f"/jobs/{job['id']}"
-        assert job["status"] in ("pending", "running") and job["views"] == 20
-        done = wait_job(c, job["id"])
-        assert done["status"] == "succeeded", done
-    return {"root": root, "job": done, "model_id": done["model_id"]}
-
-
 # --- the document -------------------------------------------------------------------------
 def test_openapi_file_is_what_the_app_serves(tmp_path):
     with client(tmp_path) as c:
@@ -66,22 +49,24 @@ def test_openapi_file_is_what_the_app_serves(tmp_path):
                          ("/models/{model_id}/detect", "post"), ("/detect", "post"),
                          ("/jobs", "get"), ("/jobs/{job_id}", "get"),
                          ("/jobs/{job_id}/cancel", "post"), ("/v2/health/live", "get"),
-                         ("/v2/health/ready", "get"), ("/metrics", "get")]:
+                         ("/v2/health/ready", "get"), ("/v2", "get"),
+                         ("/v2/models/{name}", "get"), ("/v2/models/{name}/ready", "get"),
+                         ("/v2/models/{name}/infer", "post"), ("/metrics", "get")]:
         op = paths[path][method]
         assert op.get("summary"), (path, method)
-    assert "Problem" in served["components"]["schemas"]
+    assert {"Problem", "InferenceError", "InferenceRequest"} <= set(served["components"]["schemas"])
 
 
 # --- health, ids, errors ------------------------------------------------------------------
 def test_health_request_id_and_unknown_route(tmp_path):
     with client(tmp_path, preload=True) as c:
-        assert c.get("/v2/health/live").json() == {"status": "live", "models": None}
+        assert c.get("/v2/health/live").json() == {"live": True}
         for _ in range(50):
             r = c.get("/v2/health/ready")
             if r.status_code == 200:
                 break
             time.sleep(0.1)
-        assert r.json() == {"status": "ready", "models": 0}
+        assert r.json() == {"ready": True, "models": 0, "loaded_models": []}
         r = c.get("/v2/health/live", headers={"X-Request-ID": "line-7.cam-2"})
         assert r.headers["x-request-id"] == "line-7.cam-2"
         r = c.get("/v2/health/live", headers={"X-Request-ID": "bad id with spaces"})

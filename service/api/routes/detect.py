@@ -149,13 +149,12 @@ async def _read_image(request: Request, settings: Settings, allow_model: bool
     return data, fields
 
 
-async def _detect(request: Request, response: Response, entry: ModelEntry, data: bytes,
-                  fields: dict, settings: Settings, registry: ModelRegistry, metrics,
-                  include_map: Optional[bool], include_mask: Optional[bool]) -> Detection:
-    want_map = include_map if include_map is not None else \
-        parse_bool("include_map", fields.get("include_map"), True)
-    want_mask = include_mask if include_mask is not None else \
-        parse_bool("include_mask", fields.get("include_mask"), True)
+async def run_inspection(request: Request, entry: ModelEntry, data: bytes, name: str,
+                         size: tuple[int, int], settings: Settings, registry: ModelRegistry,
+                         metrics, *, want_map: bool, want_mask: bool,
+                         want_arrays: bool = False) -> Inspection:
+    """Inspect ``data`` in one of the ``detect_concurrency`` slots (``Busy`` after
+    ``detect_wait_s``), off the event loop; records the stage metrics."""
     slots: asyncio.Semaphore = request.app.state.detect_slots
     load: DetectionLoad = request.app.state.detect_load
     start = time.perf_counter()
@@ -177,8 +176,8 @@ async def _detect(request: Request, response: Response, entry: ModelEntry, data:
     def work() -> Inspection:
         began, seconds = time.perf_counter(), None
         try:
-            out = inspect(entry, registry, data, fields["_name"], fields["_size"], settings,
-                          want_map=want_map, want_mask=want_mask, waited=began - start)
+            out = inspect(entry, registry, data, name, size, settings, want_map=want_map,
+                          want_mask=want_mask, waited=began - start, want_arrays=want_arrays)
             seconds = time.perf_counter() - began
             return out
         finally:  # released when the work ends, even if the client has gone
@@ -189,6 +188,18 @@ async def _detect(request: Request, response: Response, entry: ModelEntry, data:
     for stage, seconds in out.timings.items():
         metrics.stages.labels(stage).observe(seconds)
     metrics.detections.labels(out.label).inc()
+    return out
+
+
+async def _detect(request: Request, response: Response, entry: ModelEntry, data: bytes,
+                  fields: dict, settings: Settings, registry: ModelRegistry, metrics,
+                  include_map: Optional[bool], include_mask: Optional[bool]) -> Detection:
+    want_map = include_map if include_map is not None else \
+        parse_bool("include_map", fields.get("include_map"), True)
+    want_mask = include_mask if include_mask is not None else \
+        parse_bool("include_mask", fields.get("include_mask"), True)
+    out = await run_inspection(request, entry, data, fields["_name"], fields["_size"], settings,
+                               registry, metrics, want_map=want_map, want_mask=want_mask)
     response.headers["Server-Timing"] = ", ".join(
         f"{k};dur={v * 1000:.1f}" for k, v in out.timings.items())
     return Detection(
