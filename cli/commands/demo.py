@@ -35,7 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
     p.add_argument("--no-start", action="store_true",
                    help="fail instead of starting a service when none answers at --url")
-    p.add_argument("--class-index", type=int, default=3, help="which synthetic creature")
+    p.add_argument("--class-index", type=int, default=4,
+                   help="which synthetic creature (default 4: its missing brick covers 60 px at 96 px)")
     p.add_argument("--size", type=positive_int, default=96, help="image size (pixels)")
     p.add_argument("--views", type=positive_int, default=105, help="about this many training views")
     p.add_argument("--iterations", type=positive_int, default=1500, help="training iterations")
