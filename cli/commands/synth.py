@@ -23,17 +23,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="supersamples per axis")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace existing class folders")
+    p.add_argument("--kinds", default=None,
+                   help="comma-separated creature kinds to draw from: quadruped, biped, bird, "
+                        "crawler, and the parts hard for the pose search, bar (thin) and "
+                        "totem (near-symmetric); default the four creatures")
+    p.add_argument("--plain", action="store_true",
+                   help="one colour per part, no surface grain (texture-poor parts)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.size is not None and args.size < 16:
         raise UserError(f"--size {args.size}: images need at least 16 px per side")
     make = SynthConfig.gpu if args.preset == "gpu" else SynthConfig.cpu
+    kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip()) if args.kinds else None
     config = make(size=args.size, train_views=args.train_views,
-                  test_per_type=args.test_per_type, supersample=args.supersample)
+                  test_per_type=args.test_per_type, supersample=args.supersample,
+                  kinds=kinds, plain=args.plain or None)
     try:
         generate(args.out, args.classes, args.seed, config, args.overwrite,
                  progress=lambda s: print(s, flush=True))
-    except FileExistsError as e:
+    except (FileExistsError, ValueError) as e:
         raise UserError(str(e)) from None
     return 0

@@ -212,6 +212,7 @@ class Detector:
                       self.background)
         pose.diagnostics.coarse_view = hyps[pose.hypothesis].view_index
         pose.diagnostics.coarse_world_to_cam = hyps[pose.hypothesis].camera.world_to_cam
+        pose.diagnostics.candidates_world_to_cam = [h.camera.world_to_cam for h in hyps]
         return pose, {"coarse": t1 - t0, "refine": time.perf_counter() - t1}
 
     @torch.no_grad()

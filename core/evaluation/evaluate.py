@@ -33,13 +33,27 @@ def subset(items, limit):
     return items
 
 
+COARSE_HIT_ROTATION_RAD = 0.1  # a coarse start "in the right basin" (issue 17)
+COARSE_HIT_TRANSLATION = 0.05  # of the camera's distance to the origin
+
+
 def evaluate_pose(detector, items: list[TestItem],
                   log: Callable[[str], None] | None = None) -> dict:
-    """Estimate each item's pose without its truth, then compare with ``item.camera``."""
+    """Estimate each item's pose without its truth, then compare with ``item.camera``.
+
+    Besides the errors: the coarse stage's hit rate (share of queries with a starting
+    pose within 0.1 rad and 5 % of the camera distance of the truth: among all the starts
+    handed to refinement, and as the first start) and how well a pose confidence tells a
+    right pose (success) from a wrong one: the AUROC of the pose agreement
+    (:func:`core.anomaly.detect.pose_agreement` at the refined pose) and of the negated
+    refinement residual."""
+    from ..anomaly.detect import pose_agreement
+
     items = [it for it in items if it.camera is not None]
     if not items:
         raise ValueError("no test item has a known pose to compare with")
     rot, trans, c_rot, c_trans, secs, renders = [], [], [], [], [], []
+    hit_any, hit_top, agree, resid = [], [], [], []
     for k, it in enumerate(items):
         t0 = time.perf_counter()
         query = detector.working_image(it.image)
@@ -51,10 +65,20 @@ def evaluate_pose(detector, items: list[TestItem],
         cr, ct = pose_errors(coarse, truth)
         rot.append(r), trans.append(t), c_rot.append(cr), c_trans.append(ct)
         renders.append(pose.renders)
+        dist = float(truth[:3, 3].double().norm())
+        hits = []
+        for w2c in pose.diagnostics.candidates_world_to_cam:
+            hr, ht = pose_errors(torch.linalg.inv(w2c.double()), truth)
+            hits.append(hr < COARSE_HIT_ROTATION_RAD and ht < COARSE_HIT_TRANSLATION * dist)
+        hit_any.append(any(hits)), hit_top.append(bool(hits and hits[0]))
+        _, rendered = detector.error_terms(query, pose)
+        agree.append(pose_agreement(query, rendered)), resid.append(pose.loss)
         if log:
             log(f"{k + 1}/{len(items)} {it.name}: rot {r:.4f} rad, trans {t:.4f} "
-                f"(coarse {cr:.3f} / {ct:.3f}), {pose.renders} renders, {secs[-1]:.2f} s")
+                f"(coarse {cr:.3f} / {ct:.3f}, right basin among starts: {any(hits)}), "
+                f"agreement {agree[-1]:.3f}, {pose.renders} renders, {secs[-1]:.2f} s")
     ok = [r < SUCCESS_ROTATION_RAD and t < SUCCESS_TRANSLATION for r, t in zip(rot, trans)]
+    both = 0 < sum(ok) < len(ok)
     return {
         "queries": len(items),
         "translation_error_mean": _mean(trans),
@@ -64,6 +88,13 @@ def evaluate_pose(detector, items: list[TestItem],
         "success_rate": sum(ok) / len(ok),
         "coarse_translation_error_mean": _mean(c_trans),
         "coarse_rotation_error_mean_rad": _mean(c_rot),
+        "coarse_hit_rate": sum(hit_any) / len(hit_any),
+        "coarse_top_hit_rate": sum(hit_top) / len(hit_top),
+        "pose_agreement_mean": _mean(agree),
+        # None when every pose is right (or every one wrong): nothing to separate
+        "confidence_auroc_agreement": image_auroc(agree, [int(o) for o in ok]) if both else None,
+        "confidence_auroc_residual": image_auroc([-x for x in resid], [int(o) for o in ok])
+        if both else None,
         "seconds_per_query_median": _median(secs),
         "renders_per_query_median": _median(renders),
     }

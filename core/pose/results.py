@@ -15,6 +15,7 @@ class PoseDiagnostics:
 
     coarse_view: int | None = None  # training view of the winning coarse hypothesis
     coarse_world_to_cam: Tensor | None = None  # [4, 4] that hypothesis before refinement
+    candidates_world_to_cam: list[Tensor] = field(default_factory=list)  # every coarse start
     screen_costs: list[float] = field(default_factory=list)  # per hypothesis, coarsest level
     masked_share: float = 0.0  # largest share of pixels left out as defect-like blobs
 

@@ -22,6 +22,9 @@ class SynthConfig:
     missing_threshold: float = 0.04  # |defective - intact| (max over RGB) in [0, 1]
     types: tuple[str, ...] = ("Burrs", "Missing", "Stains")
     vary_look: bool = True  # each class its own lights and surface grain (core.synth.look)
+    kinds: tuple[str, ...] = ()  # creature kinds to draw from (empty: the four creatures);
+    # "bar" (thin) and "totem" (near-symmetric) are the hard parts of core.synth.creature
+    plain: bool = False  # one colour for the whole part, no surface grain
 
     @staticmethod
     def cpu(**kw) -> SynthConfig:

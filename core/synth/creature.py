@@ -247,7 +247,40 @@ def _crawler(rng, c: _Cells) -> None:
     c.box("tail", -2, 0, 0, 1, 1, 2)
 
 
+def _bar(rng, c: _Cells) -> None:
+    """A thin part: a bar one stud wide and one brick high, 10-16 long, with one or two
+    right-angle bends (a bracket) or none (a shaft), and sometimes a one-stud tab."""
+    x, y, z = 0, 0, 0
+    bends = int(rng.integers(0, 3))
+    length = random_int(rng, 10, 16)
+    cuts = sorted(rng.choice(np.arange(3, length - 2), bends, replace=False)) if bends else []
+    dx, dy = 1, 0
+    for k in range(length):
+        c.box("body", x, x + 1, y, y + 1, z, z + 1)
+        if k in cuts:
+            dx, dy = (0, 1) if dx else (1, 0)
+        x, y = x + dx, y + dy
+    if rng.random() < 0.5:
+        c.box("tab", 0, 1, 0, 1, 1, 2)
+
+
+def _totem(rng, c: _Cells) -> None:
+    """A near-symmetric part: square layers, centred on one axis (fourfold symmetric about
+    the vertical), narrowing upwards, with one stud-sized nub that breaks the symmetry."""
+    w = random_int(rng, 4, 6)
+    z = 0
+    while w >= 2 and z < 7:
+        off = (6 - w) // 2
+        c.box("body", off, off + w, off, off + w, z, z + random_int(rng, 1, 2))
+        z = max(z + 1, max(k[2] for k in c.part) + 1)
+        w -= int(rng.integers(0, 2)) or (1 if z > 3 else 0)
+    c.box("nub", 6 - (6 - 4) // 2, 6 - (6 - 4) // 2 + 1, 3, 4, 0, 1)
+
+
 _KINDS = {"quadruped": _quadruped, "biped": _biped, "bird": _bird, "crawler": _crawler}
+# Parts that are hard for the pose search (issue 17): thin, near-symmetric. Asked for by
+# name (SynthConfig.kinds), never drawn among the creatures above.
+HARD_KINDS = {"bar": _bar, "totem": _totem}
 
 
 def _tile(cells: dict, colour_of: dict, rng) -> list[Brick]:
@@ -278,12 +311,21 @@ def _tile(cells: dict, colour_of: dict, rng) -> list[Brick]:
 
 
 def make_creature(rng: np.random.Generator, object_radius: float = 0.95,
-                  min_bricks: int = 15, max_bricks: int = 60) -> Creature:
-    """A random brick creature (quadruped, biped, bird or crawler) of 15-60 bricks."""
+                  min_bricks: int = 15, max_bricks: int = 60, kinds: tuple[str, ...] = (),
+                  plain: bool = False) -> Creature:
+    """A random brick creature (quadruped, biped, bird or crawler) of 15-60 bricks, or one
+    of ``kinds`` (any of those and :data:`HARD_KINDS`; hard parts may have fewer bricks);
+    ``plain``: every brick the same colour."""
+    builders = {**_KINDS, **HARD_KINDS}
+    unknown = [k for k in kinds if k not in builders]
+    if unknown:
+        raise ValueError(f"unknown creature kind(s) {unknown}; one of {sorted(builders)}")
+    if any(k in HARD_KINDS for k in kinds):
+        min_bricks = min(min_bricks, 3)
     for _ in range(200):
-        kind = str(rng.choice(list(_KINDS)))
+        kind = str(rng.choice(list(kinds or _KINDS)))
         cells = _Cells()
-        _KINDS[kind](rng, cells)
+        builders[kind](rng, cells)
         cells.largest_piece()
         names = list(PALETTE)
         main, second, third = (names[i] for i in rng.choice(len(names), 3, replace=False))
@@ -302,12 +344,14 @@ def make_creature(rng: np.random.Generator, object_radius: float = 0.95,
         tiled = _tile(cells.part, colour_of, rng)
         if not (min_bricks <= len(tiled) <= max_bricks):
             continue
+        if plain:
+            tiled = [(b, main) for b, _ in tiled]
         bricks = []
         for b, colour in tiled:
-            if colour == main and rng.random() < 0.12:  # a few off-colour bricks
+            if not plain and colour == main and rng.random() < 0.12:  # a few off-colour bricks
                 colour = str(rng.choice([second, third]))
             base = ACCENTS[colour[2:]] if colour.startswith("a:") else PALETTE[colour]
-            jitter = rng.uniform(0.93, 1.07)
+            jitter = 1.0 if plain else rng.uniform(0.93, 1.07)
             bricks.append(replace(b, rgb=tuple(float(min(1.0, v * jitter)) for v in base)))
         lo = np.array([min(b.x for b in bricks), min(b.y for b in bricks),
                        min(b.z for b in bricks) * BRICK_H], float)

@@ -40,7 +40,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -88,10 +88,13 @@ def generate_class(out: str | Path, index: int, seed: int = 0,
         shutil.rmtree(root)
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([seed, index])
-    creature = make_creature(rng, config.object_radius)
+    creature = make_creature(rng, config.object_radius, kinds=tuple(config.kinds),
+                             plain=config.plain)
     intact = build_scene(creature)
     ss = config.ss
     look = draw_look(np.random.default_rng([seed, index, 1])) if config.vary_look else Look()
+    if config.plain:
+        look = replace(look, grain=0.0)
 
     def cast(scene, cam):
         return ray_cast(scene, cam, ss, look)

@@ -217,6 +217,26 @@ def test_each_class_has_its_own_look_and_a_grain_varies_the_albedo(tmp_path):
     assert load_look(e) == Look()
 
 
+def test_hard_parts_are_thin_near_symmetric_and_plain():
+    from core.synth.creature import make_creature
+
+    for seed in range(3):
+        bar = make_creature(np.random.default_rng([seed, 0]), kinds=("bar",), plain=True)
+        assert bar.kind == "bar" and len({b.rgb for b in bar.bricks}) == 1  # one colour
+        cells = {c for b in bar.bricks for c in b.cells()}
+        assert len({c[2] for c in cells}) <= 2 and len(cells) >= 10  # one layer (and a tab)
+        # thin: every cell has at most two neighbours in its layer (a chain, one stud wide)
+        assert all(sum((x + dx, y + dy, z) in cells for dx, dy in ((1, 0), (-1, 0), (0, 1),
+                                                                     (0, -1))) <= 2
+                   for x, y, z in cells)
+        totem = make_creature(np.random.default_rng([seed, 0]), kinds=("totem",))
+        cells = {c for b in totem.bricks for c in b.cells()}
+        mirrored = {(5 - x, y, z) for x, y, z in cells}
+        assert len(cells & mirrored) >= 0.8 * len(cells)  # near-symmetric, not exactly
+    with pytest.raises(ValueError, match="unknown creature kind"):
+        make_creature(np.random.default_rng(0), kinds=("dragon",))
+
+
 def _digest(folder):
     h = hashlib.sha256()
     for p in sorted(folder.rglob("*")):
