@@ -103,7 +103,8 @@ def _location(loc) -> str:
 # domain error -> HTTP status (the most specific class first)
 DOMAIN_STATUS: tuple[tuple[type, int], ...] = (
     (domain.NotFound, 404), (domain.Conflict, 409), (domain.UnusableModel, 409),
-    (domain.QueueFull, 503), (domain.Busy, 503), (domain.TooLarge, 413),
+    (domain.QueueFull, 503), (domain.Busy, 503), (domain.Unavailable, 503),
+    (domain.TooLarge, 413),
     (domain.UnsupportedMedia, 415), (domain.BadInput, 422),
 )
 

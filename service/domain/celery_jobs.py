@@ -36,7 +36,7 @@ from typing import Optional
 
 from ..settings import Settings
 from . import worker
-from .errors import Conflict, NotFound, QueueFull
+from .errors import Conflict, NotFound, QueueFull, Unavailable
 from .jobs import (
     ACTIVE_STATUSES,
     JOB_STATUSES,
@@ -55,8 +55,21 @@ QUEUE = "splatpose-train"
 RESERVE_TTL_S = 900  # a reservation whose upload never completes frees its product after this
 
 
-class Unavailable(RuntimeError):
-    """Redis cannot be reached."""
+def _redis_errors(method):
+    """Redis unreachable (or timing out) -> :class:`Unavailable` (503), not a 500."""
+    import functools
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        import redis
+
+        try:
+            return method(self, *args, **kwargs)
+        except redis.RedisError as exc:
+            raise Unavailable(f"the job engine's Redis at {self.settings.broker_url} did not "
+                              f"answer ({type(exc).__name__}); try again shortly") from exc
+
+    return wrapper
 
 
 def _redis(url: str):
@@ -171,8 +184,8 @@ class CeleryJobManager:
         try:
             self.records.r.ping()
         except Exception as exc:  # noqa: BLE001 - redis raises its own family
-            raise Unavailable(f"the job engine is celery but Redis at "
-                              f"{self.settings.broker_url} cannot be reached: {exc}") from exc
+            raise RuntimeError(f"the job engine is celery but Redis at "
+                               f"{self.settings.broker_url} cannot be reached: {exc}") from exc
 
     def stop(self, timeout: float = 10.0) -> None:
         """Nothing to stop: the jobs belong to the workers, not to this replica."""
@@ -187,6 +200,7 @@ class CeleryJobManager:
             return self._celery
 
     # --- submission ----------------------------------------------------------------------
+    @_redis_errors
     def reserve(self, product: str) -> Reservation:
         key = f"{PREFIX}product:{product}"
         jid = new_id()
@@ -215,6 +229,7 @@ class CeleryJobManager:
     def _release(self, rsv: Reservation) -> None:
         self.records.release_product(rsv.product, rsv.job_id)
 
+    @_redis_errors
     def submit(self, rsv: Reservation, *, views: int, source: str, config: dict,
                train_config: dict) -> JobRecord:
         rsv.used = True
@@ -264,18 +279,21 @@ class CeleryJobManager:
             self.records.release_product(rec.product, rec.id)
         return rec
 
+    @_redis_errors
     def get(self, job_id: str) -> JobRecord:
         rec = self.records.load(job_id)
         if rec is None:
             raise NotFound(f"no job with id {job_id!r}", kind="job-not-found")
         return self._view(rec)
 
+    @_redis_errors
     def list(self, status: Optional[str] = None, product: Optional[str] = None) -> list[JobRecord]:
         recs = [self._view(r) for r in self.records.load_many(self.records.ids())]
         recs = [r for r in recs if (status is None or r.status == status)
                 and (product is None or r.product == product)]
         return sorted(recs, key=lambda r: (r.created, r.id), reverse=True)
 
+    @_redis_errors
     def status_of(self, job_id: str) -> Optional[str]:
         rec = self.records.load(job_id)
         return None if rec is None else self._view(rec).status
@@ -289,6 +307,7 @@ class CeleryJobManager:
             log.warning("job counts: Redis unavailable")
         return out
 
+    @_redis_errors
     def cancel(self, job_id: str) -> tuple[JobRecord, bool]:
         rec = self.get(job_id)
         if rec.status not in ACTIVE_STATUSES:

@@ -78,3 +78,13 @@ class TooLarge(DomainError):
     """Data larger than a configured limit."""
 
     kind = "payload-too-large"
+
+
+class Unavailable(DomainError):
+    """A backing service (the job engine's Redis) cannot be reached; try again later."""
+
+    kind = "unavailable"
+
+    def __init__(self, message: str, retry_after_s: int = 5, **extra):
+        super().__init__(message, **extra)
+        self.retry_after_s = retry_after_s

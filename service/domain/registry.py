@@ -208,8 +208,8 @@ class ModelRegistry:
 
     def _check(self, entry: ModelEntry, force: bool = False) -> str:
         """Compare ``entry`` with the store: ``"same"``, ``"changed"`` (re-read; its detector
-        takes the new thresholds, or is reloaded when the calibration changed) or
-        ``"gone"`` (dropped from the registry)."""
+        is dropped and loaded again on its next use) or ``"gone"`` (dropped from the
+        registry)."""
         now = time.monotonic()
         if not force and now - entry.checked_at < CHECK_S:
             return "same"
@@ -226,21 +226,12 @@ class ModelRegistry:
             log.info("model %s left the store (deleted elsewhere)", entry.id)
             return "gone"
         fresh = self._read(entry.path)
-        with entry.gate.exclusive(), entry.load_lock:
-            old_cal = entry.metadata.get("calibration")
-            entry.metadata, entry.error, entry.signature = fresh.metadata, fresh.error, fresh.signature
-            det = entry.detector
-            if det is not None:
-                if fresh.error or fresh.metadata.get("calibration") != old_cal:
-                    self._unload(entry)
-                else:
-                    det.apply_calibration(dict(old_cal or {}))
-                    try:
-                        if entry.overrides:
-                            det.set_thresholds(**entry.overrides)
-                        det.model.metadata["overrides"] = dict(entry.overrides)
-                    except ValueError:
-                        self._unload(entry)
+        # no lock and no gate: this may run on the event loop. The detector is dropped and
+        # loaded again (from the new model.json) on its next use, 0.04 s from a warm cache;
+        # a detection already running keeps the detector it started with.
+        entry.metadata, entry.error, entry.signature = fresh.metadata, fresh.error, fresh.signature
+        entry.load_error = None
+        self._unload(entry)
         log.info("model %s changed in the store: re-read", entry.id)
         return "changed"
 

@@ -92,3 +92,20 @@ def test_intake_refuses_bad_data_before_queueing(tmp_path):
     assert jobs.list() == []  # nothing was queued
     with jobs.reserve("p"):  # and the product's reservation was released
         pass
+
+
+def test_celery_engine_without_redis_answers_unavailable(tmp_path):
+    pytest.importorskip("redis", reason="the celery engine's client is a test extra")
+    from service.domain.celery_jobs import CeleryJobManager
+    from tests.service.helpers import free_port
+
+    s = settings(tmp_path, job_engine="celery",
+                 broker_url=f"redis://127.0.0.1:{free_port()}/0")  # nothing listens there
+    jobs = CeleryJobManager(s, JobStore(s.job_dir), next_model_version=lambda product: 1)
+    with pytest.raises(errors.Unavailable, match="did not answer") as exc:
+        jobs.get("abc")
+    assert domain_problem(exc.value).status == 503
+    with pytest.raises(errors.Unavailable):
+        jobs.reserve("gear")
+    with pytest.raises(RuntimeError, match="cannot be reached"):
+        jobs.start()

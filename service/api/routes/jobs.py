@@ -17,7 +17,7 @@ router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[MANAGE],
 
 @router.get("", response_model=JobList, summary="List training jobs (newest first)",
             responses=responses(422))
-async def list_jobs(jobs: JobsDep,
+def list_jobs(jobs: JobsDep,
                     status: Optional[JobStatus] = Query(None, description="only this status"),
                     product: Optional[str] = Query(None, description="only this product"),
                     limit: int = Query(100, ge=1, le=1000)) -> JobList:
@@ -29,7 +29,7 @@ async def list_jobs(jobs: JobsDep,
                         "PSNR, `eta_s` the estimated seconds left. When `status` is "
                         "`succeeded`, the model is at `/models/{model_id}`.",
             responses=responses(404, 422))
-async def get_job(job_id: str, jobs: JobsDep) -> Job:
+def get_job(job_id: str, jobs: JobsDep) -> Job:
     return Job(**jobs.get(job_id).public())
 
 
@@ -41,7 +41,7 @@ async def get_job(job_id: str, jobs: JobsDep) -> Job:
                          "that is already over is a 409.",
              responses={200: {"description": "Cancelled", "model": Job},
                         **responses(404, 409, 422)})
-async def cancel_job(job_id: str, jobs: JobsDep, response: Response) -> Job:
+def cancel_job(job_id: str, jobs: JobsDep, response: Response) -> Job:
     rec, over = jobs.cancel(job_id)
     if over:
         response.status_code = 200
