@@ -13,7 +13,8 @@ from ..main import existing_path, positive_int
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", type=existing_path,
-                   help="a MAD-Sim class folder or a NeRF-synthetic scene folder")
+                   help="a dataset folder: MAD-Sim class, NeRF-synthetic scene, or a capture "
+                        "(nerfstudio transforms.json, COLMAP sparse model, NeuS)")
     p.add_argument("--size", type=positive_int, default=None, help="resize to this width on load")
 
 

@@ -50,13 +50,18 @@ class Camera:
     ) -> Camera:
         """From a NeRF/Blender ``transform_matrix`` (camera-to-world, OpenGL axes) and
         ``camera_angle_x`` (horizontal field of view in radians)."""
+        fx = 0.5 * width / math.tan(0.5 * float(camera_angle_x))
+        return Camera.from_gl(cam_to_world_gl, fx, fx, width / 2.0, height / 2.0, width, height)
+
+    @staticmethod
+    def from_gl(cam_to_world_gl: Tensor | list, fx: float, fy: float, cx: float, cy: float,
+                width: int, height: int) -> Camera:
+        """From a camera-to-world matrix in OpenGL axes (NeRF, nerfstudio) and intrinsics."""
         c2w = torch.as_tensor(cam_to_world_gl, dtype=torch.float64)
         if tuple(c2w.shape) != (4, 4):
             raise ValueError(f"transform_matrix must be 4x4, got {tuple(c2w.shape)}")
-        c2w_cv = c2w @ GL_TO_CV
-        w2c = torch.linalg.inv(c2w_cv)
-        fx = 0.5 * width / math.tan(0.5 * float(camera_angle_x))
-        return Camera(fx, fx, width / 2.0, height / 2.0, int(width), int(height),
+        w2c = torch.linalg.inv(c2w @ GL_TO_CV)
+        return Camera(float(fx), float(fy), float(cx), float(cy), int(width), int(height),
                       w2c.to(torch.float32))
 
     @staticmethod

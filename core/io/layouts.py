@@ -1,4 +1,5 @@
-"""Readers for the two benchmark layouts: MAD-Sim and NeRF-synthetic.
+"""Dataset layouts: the two benchmarks (MAD-Sim, NeRF-synthetic) and real captures
+(nerfstudio / instant-ngp, COLMAP, NeuS; :mod:`.capture`).
 
 MAD-Sim (one folder per object class)::
 
@@ -21,6 +22,15 @@ load to the requested ``size`` (an int: the width, aspect kept; or ``(width, hei
 (:meth:`core.geometry.Camera.scaled`). NeRF/Blender camera-to-world OpenGL matrices become
 OpenCV world-to-camera matrices here, once (:meth:`core.geometry.Camera.from_nerf`).
 
+Real captures (``detect_layout`` names them)::
+
+    "capture"  <scene>/transforms.json without train/good/ (nerfstudio, instant-ngp)
+    "colmap"   <scene>/sparse/0/ + images/ (:mod:`.colmap`)
+    "neus"     <scene>/cameras_sphere.npz + image/ (:mod:`.neus`)
+
+have no test split: every 8th view is held out as a good test view with its camera
+(:func:`.capture.split_views`), the others train.
+
 Problems with the data raise :class:`DatasetError` (a ``ValueError``) naming the file.
 """
 
@@ -30,6 +40,16 @@ from pathlib import Path
 
 import torch
 
+from ..geometry.distortion import Distortion
+from .capture import (
+    CaptureFrame,
+    decode_with_alpha,
+    finish_view,
+    folder_mask,
+    load_capture_view,
+    split_views,
+)
+from .colmap import is_colmap, read_colmap
 from .images import (
     DatasetError,
     PathLike,
@@ -41,22 +61,39 @@ from .images import (
     target_size,
     to_tensor,
 )
-from .transforms import Frame, frame_camera, frames_by_image, relative_name
+from .neus import is_neus, read_neus
+from .transforms import Frame, frame_camera, frames_by_image, relative_name, resolve
 from .views import GOOD, TestItem, View
 
 NERF_SPLITS = ("train", "val", "test")
+CAPTURE_LAYOUTS = ("capture", "colmap", "neus")
 
 
-def _read_view(path: Path, fr: Frame, angle: float, size: Size, root: Path) -> View:
-    img = load_rgb(path)
-    h0, w0 = img.shape[:2]
-    w, h = target_size(w0, h0, size)
-    return View(to_tensor(resize_array(img, w, h)), frame_camera(fr, angle, w0, h0, w, h),
-                relative_name(path, root))
+def _read_view(path: Path, fr: Frame, angle: float | None, size: Size, root: Path) -> View:
+    """A frame of a ``transforms*.json``: its photo with the frame's camera, undistorted and
+    masked (``mask_path``) like any capture."""
+    rgb, alpha = decode_with_alpha(path)
+    h0, w0 = rgb.shape[:2]
+    cam = frame_camera(fr, angle, w0, h0, w0, h0, source=path)
+    mask = None
+    if fr.mask_path is not None:
+        try:
+            mask = resolve(root, fr.mask_path)
+        except ValueError as e:
+            raise DatasetError(f"{path}: mask_path: {e}") from None
+        if mask is None:
+            raise DatasetError(f"{path}: its mask_path {fr.mask_path!r} is not a file under "
+                               f"{root}")
+    else:
+        mask = folder_mask(root, path)
+    distortion = fr.lens.distortion if fr.lens is not None else Distortion()
+    frame = CaptureFrame(path, cam, relative_name(path, root), distortion, mask)
+    return finish_view(frame, rgb, alpha, size)
 
 
 def detect_layout(path: PathLike) -> str:
-    """``"mad"`` for a MAD-Sim class folder, ``"nerf"`` for a NeRF-synthetic scene folder."""
+    """``"mad"`` (MAD-Sim class), ``"nerf"`` (NeRF-synthetic scene), or a capture:
+    ``"capture"`` (nerfstudio / instant-ngp), ``"colmap"`` or ``"neus"``."""
     root = Path(path)
     if not root.is_dir():
         raise DatasetError(f"{root}: not a directory")
@@ -66,8 +103,16 @@ def detect_layout(path: PathLike) -> str:
         return "nerf"
     if (root / "train" / "good").is_dir():
         return "mad"  # loading will report the missing transforms.json
-    raise DatasetError(f"{root}: neither a MAD-Sim class folder (train/good/ + "
-                       f"transforms.json) nor a NeRF-synthetic scene (transforms_train.json)")
+    if is_neus(root):
+        return "neus"
+    if is_colmap(root):
+        return "colmap"
+    if (root / "transforms.json").is_file():
+        return "capture"
+    raise DatasetError(f"{root}: not a dataset folder: none of a MAD-Sim class (train/good/ + "
+                       f"transforms.json), a NeRF-synthetic scene (transforms_train.json), a "
+                       f"nerfstudio / instant-ngp capture (transforms.json), a COLMAP model "
+                       f"(sparse/0/) or a NeuS scene (cameras_sphere.npz + image/)")
 
 
 def load_mad_train(path: PathLike, size: Size = None) -> list[View]:
@@ -103,10 +148,32 @@ def load_nerf_split(path: PathLike, split: str, size: Size = None) -> list[View]
     return [_read_view(p, fr, angle, size, root) for p, fr in frames]
 
 
+def load_capture(path: PathLike, size: Size = None) -> list[View]:
+    """Every view of a real capture (nerfstudio, COLMAP or NeuS), in the capture's order."""
+    root = Path(path)
+    layout = detect_layout(root)
+    if layout == "neus":
+        return [load_capture_view(f, size) for f in read_neus(root)]
+    if layout == "colmap":
+        return [load_capture_view(f, size) for f in read_colmap(root)]
+    if layout == "capture":
+        tj = root / "transforms.json"
+        angle, by_image = frames_by_image(tj)
+        if not by_image:
+            raise DatasetError(f"{tj}: no frames")
+        frames = sorted(by_image.items(), key=lambda kv: kv[1].index)
+        return [_read_view(p, fr, angle, size, root) for p, fr in frames]
+    raise DatasetError(f"{root}: a {layout} dataset, not a capture")
+
+
 def load_train_views(path: PathLike, size: Size = None) -> list[View]:
-    """Posed defect-free training views of either layout (MAD train/good, NeRF train)."""
-    if detect_layout(path) == "mad":
+    """Posed defect-free training views of any layout (MAD train/good, NeRF train, a
+    capture's views but every 8th)."""
+    layout = detect_layout(path)
+    if layout == "mad":
         return load_mad_train(path, size)
+    if layout in CAPTURE_LAYOUTS:
+        return split_views(load_capture(path, size))[0]
     return load_nerf_split(path, "train", size)
 
 
@@ -164,7 +231,11 @@ def load_nerf_test(path: PathLike, size: Size = None, split: str = "test") -> li
 
 
 def load_test_items(path: PathLike, size: Size = None) -> list[TestItem]:
-    """Test items of either layout (MAD test/, or the NeRF test split)."""
-    if detect_layout(path) == "mad":
+    """Test items of any layout (MAD test/, the NeRF test split, a capture's every 8th view
+    as a good view with its camera)."""
+    layout = detect_layout(path)
+    if layout == "mad":
         return load_mad_test(path, size)
+    if layout in CAPTURE_LAYOUTS:
+        return split_views(load_capture(path, size))[1]
     return load_nerf_test(path, size)

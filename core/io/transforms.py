@@ -1,5 +1,12 @@
-"""NeRF / MAD-Sim ``transforms*.json`` files: parsing, validation, and pairing each frame's
-``file_path`` with its image file.
+"""NeRF / MAD-Sim / nerfstudio / instant-ngp ``transforms*.json`` files: parsing,
+validation, and pairing each frame's ``file_path`` with its image file.
+
+The camera is ``camera_angle_x`` (NeRF: a horizontal field of view, principal point at the
+centre) or nerfstudio's intrinsics ``fl_x``, ``fl_y``, ``cx``, ``cy``, ``w``, ``h`` with
+``camera_model`` (``PINHOLE``, ``OPENCV`` with ``k1 k2 p1 p2`` [``k3``], ``OPENCV_FISHEYE``
+with ``k1..k4``), given once for the file or per frame (a frame's own keys win). A frame may
+name a ``mask_path``. ``applied_transform`` (the change nerfstudio already applied to every
+``transform_matrix``) and ``aabb_scale`` are accepted and not needed.
 
 A ``file_path`` is resolved relative to the JSON's folder, with or without a leading ``./``
 and with or without an image extension (:func:`frame_key` is the one normalisation).
@@ -16,6 +23,7 @@ import numpy as np
 import torch
 
 from ..geometry.camera import Camera
+from ..geometry.distortion import Distortion
 from .images import IMAGE_EXTS, DatasetError
 from .jsonio import parse_json
 
@@ -68,14 +76,92 @@ def frame_stem(file_path: str) -> str:
 
 
 @dataclass(frozen=True)
+class Lens:
+    """nerfstudio intrinsics in pixels of the file's own image size (``None``: the image's
+    centre, or its size)."""
+
+    fx: float
+    fy: float
+    cx: float | None
+    cy: float | None
+    width: int | None
+    height: int | None
+    distortion: Distortion
+
+
+@dataclass(frozen=True)
 class Frame:
     index: int
     file_path: str
     matrix: np.ndarray  # [4, 4] camera-to-world, OpenGL axes
+    lens: Lens | None = None  # None: the file's camera_angle_x
+    mask_path: str | None = None
 
 
-def read_transforms(path: Path) -> tuple[float, list[Frame]]:
-    """Parse and validate a NeRF ``transforms*.json``."""
+INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_model",
+                  "k1", "k2", "k3", "k4", "p1", "p2")
+
+
+def _number(where: str, key: str, value, positive: bool = False) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: {key} must be a number, got {value!r}") from None
+    if not np.isfinite(x) or (positive and x <= 0) or abs(x) > MAX_COORDINATE:
+        raise DatasetError(f"{where}: {key} must be a finite{' positive' if positive else ''} "
+                           f"number, got {value!r}")
+    return x
+
+
+def _lens(where: str, keys: dict) -> Lens | None:
+    """The intrinsics in ``keys`` (the file's merged with the frame's), ``None`` without
+    ``fl_x``."""
+    if "fl_x" not in keys:
+        for k in ("fl_y", "cx", "cy"):
+            if k in keys:
+                raise DatasetError(f"{where}: {k} is given but fl_x is not")
+        return None
+    fx = _number(where, "fl_x", keys["fl_x"], positive=True)
+    fy = _number(where, "fl_y", keys.get("fl_y", fx), positive=True)
+    cx = _number(where, "cx", keys["cx"]) if "cx" in keys else None
+    cy = _number(where, "cy", keys["cy"]) if "cy" in keys else None
+    size = []
+    for k in ("w", "h"):
+        v = keys.get(k)
+        if v is not None:
+            v = _number(where, k, v, positive=True)
+            if v != int(v):
+                raise DatasetError(f"{where}: {k} must be a whole number of pixels, got {v}")
+            v = int(v)
+        size.append(v)
+    k = {n: _number(where, n, keys.get(n, 0.0)) for n in ("k1", "k2", "k3", "k4", "p1", "p2")}
+    model = keys.get("camera_model")
+    if model is None:
+        model = "OPENCV" if any(k.values()) else "PINHOLE"
+    model = str(model).upper()
+    if model in ("PINHOLE", "SIMPLE_PINHOLE") and any(k.values()):
+        raise DatasetError(f"{where}: camera_model {model} takes no distortion, but "
+                           f"{', '.join(n for n, v in k.items() if v)} are given")
+    if model == "OPENCV":
+        if k["k4"]:
+            raise DatasetError(f"{where}: the OPENCV model has k1, k2, k3, p1, p2; k4 is "
+                               f"given (use OPENCV_FISHEYE for k1..k4)")
+        coeffs = (k["k1"], k["k2"], k["p1"], k["p2"]) + ((k["k3"],) if k["k3"] else ())
+    elif model == "OPENCV_FISHEYE":
+        if k["p1"] or k["p2"]:
+            raise DatasetError(f"{where}: OPENCV_FISHEYE has no p1, p2")
+        coeffs = (k["k1"], k["k2"], k["k3"], k["k4"])
+    elif model in ("PINHOLE", "SIMPLE_PINHOLE"):
+        coeffs = ()
+    else:
+        raise DatasetError(f"{where}: camera_model {model!r} is not supported (PINHOLE, "
+                           f"OPENCV, OPENCV_FISHEYE)")
+    return Lens(fx, fy, cx, cy, size[0], size[1], Distortion(model, coeffs))
+
+
+def read_transforms(path: Path) -> tuple[float | None, list[Frame]]:
+    """Parse and validate a ``transforms*.json``: (``camera_angle_x`` or ``None``, frames).
+    Every frame has a camera: the file's angle or its (own or the file's) intrinsics."""
     if not path.is_file():
         raise DatasetError(f"{path}: transforms file not found")
     try:
@@ -84,15 +170,16 @@ def read_transforms(path: Path) -> tuple[float, list[Frame]]:
         raise DatasetError(f"{path}: not a readable JSON file ({e})") from e
     if not isinstance(meta, dict):
         raise DatasetError(f"{path}: expected a JSON object with camera_angle_x and frames")
-    if "camera_angle_x" not in meta:
-        raise DatasetError(f"{path}: missing camera_angle_x (horizontal field of view, rad)")
-    try:
-        angle = float(meta["camera_angle_x"])
-    except (TypeError, ValueError):
-        raise DatasetError(f"{path}: camera_angle_x must be a number, "
-                           f"got {meta['camera_angle_x']!r}") from None
-    if not (0.0 < angle < math.pi):
-        raise DatasetError(f"{path}: camera_angle_x must be in (0, pi) radians, got {angle}")
+    angle = None
+    if "camera_angle_x" in meta:
+        try:
+            angle = float(meta["camera_angle_x"])
+        except (TypeError, ValueError):
+            raise DatasetError(f"{path}: camera_angle_x must be a number, "
+                               f"got {meta['camera_angle_x']!r}") from None
+        if not (0.0 < angle < math.pi):
+            raise DatasetError(f"{path}: camera_angle_x must be in (0, pi) radians, got {angle}")
+    shared = {k: meta[k] for k in INTRINSIC_KEYS if k in meta}
     frames = meta.get("frames")
     if not isinstance(frames, list):
         raise DatasetError(f"{path}: missing a 'frames' list")
@@ -120,7 +207,14 @@ def read_transforms(path: Path) -> tuple[float, list[Frame]]:
             raise DatasetError(f"{where}: transform_matrix last row must be [0, 0, 0, 1]")
         if abs(np.linalg.det(m[:3, :3])) < 1e-8:
             raise DatasetError(f"{where}: transform_matrix rotation part is singular")
-        out.append(Frame(i, fr["file_path"], m))
+        lens = _lens(where, {**shared, **{k: fr[k] for k in INTRINSIC_KEYS if k in fr}})
+        if lens is None and angle is None:
+            raise DatasetError(f"{where}: no camera: give camera_angle_x (horizontal field of "
+                               f"view, rad) or fl_x (focal length, px) for the file or frame")
+        mask = fr.get("mask_path")
+        if mask is not None and not isinstance(mask, str):
+            raise DatasetError(f"{where}: mask_path must be a string, got {mask!r}")
+        out.append(Frame(i, fr["file_path"], m, lens, mask))
     return angle, out
 
 
@@ -169,9 +263,20 @@ def frames_by_image(json_path: Path) -> tuple[float, dict[Path, Frame]]:
     return angle, by_image
 
 
-def frame_camera(fr: Frame, angle: float, w0: int, h0: int, w: int, h: int) -> Camera:
-    """The frame's camera for its ``w0 x h0`` image, scaled to ``w x h``."""
-    return Camera.from_nerf(torch.from_numpy(fr.matrix), angle, w0, h0).scaled(w, h)
+def frame_camera(fr: Frame, angle: float | None, w0: int, h0: int, w: int, h: int,
+                 source: Path | str = "") -> Camera:
+    """The frame's camera for its ``w0 x h0`` image, scaled to ``w x h`` (pinhole: a lens's
+    distortion is ``fr.lens.distortion``, removed from the image at load)."""
+    c2w = torch.from_numpy(fr.matrix)
+    lens = fr.lens
+    if lens is None:
+        return Camera.from_nerf(c2w, angle, w0, h0).scaled(w, h)
+    if (lens.width or w0, lens.height or h0) != (w0, h0):
+        raise DatasetError(f"{source or fr.file_path}: image is {w0}x{h0} but its camera's "
+                           f"w, h say {lens.width}x{lens.height}")
+    cx = w0 / 2.0 if lens.cx is None else lens.cx
+    cy = h0 / 2.0 if lens.cy is None else lens.cy
+    return Camera.from_gl(c2w, lens.fx, lens.fy, cx, cy, w0, h0).scaled(w, h)
 
 
 def relative_name(path: Path, root: Path) -> str:

@@ -85,7 +85,7 @@ def test_data_errors_are_one_line(tmp_path, capsys):
     (cls / "transforms.json").write_text(json.dumps({"not": "transforms"}))
     assert main(["train", str(cls), "--out", str(tmp_path / "m")]) == 2
     line = _error_line(capsys)
-    assert "transforms.json" in line and "camera_angle_x" in line
+    assert "transforms.json" in line and "frames" in line
 
 
 def test_version_and_help(capsys):
@@ -102,7 +102,7 @@ def test_dataset_command(tiny_class, tmp_path, capsys):
     assert main(["dataset", str(tiny_class), "--size", "20"]) == 0
     assert "mad layout" in capsys.readouterr().out
     assert main(["dataset", str(tmp_path)]) == 2
-    assert "neither a MAD-Sim" in _error_line(capsys)
+    assert "not a dataset folder" in _error_line(capsys)
 
 
 def test_synth_writes_the_views_asked_for(tmp_path, capsys):

@@ -191,7 +191,7 @@ def test_nerf_layout_of_a_generated_class(generated, tmp_path):
 def test_detect_layout_errors(tmp_path):
     with pytest.raises(DatasetError, match="not a directory"):
         detect_layout(tmp_path / "nowhere")
-    with pytest.raises(DatasetError, match="neither"):
+    with pytest.raises(DatasetError, match="not a dataset folder"):
         detect_layout(tmp_path)
 
 
@@ -226,7 +226,7 @@ def test_unreadable_image(mad):
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda m: m.pop("camera_angle_x"), "missing camera_angle_x"),
+    (lambda m: m.pop("camera_angle_x"), "give camera_angle_x .* or fl_x"),
     (lambda m: m.update(camera_angle_x="wide"), "camera_angle_x must be a number"),
     (lambda m: m.pop("frames"), "frames"),
     (lambda m: m["frames"][1].pop("transform_matrix"), "frame 1 .*missing transform_matrix"),

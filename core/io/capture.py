@@ -1,0 +1,126 @@
+"""Real captures: posed photos from a rig or from structure-from-motion, in any of the
+formats people have (nerfstudio / instant-ngp ``transforms.json``, COLMAP sparse models,
+the NeuS / IDR DTU layout; the readers are :mod:`.transforms`, :mod:`.colmap`, :mod:`.neus`).
+
+Every reader gives :class:`CaptureFrame` s; :func:`load_capture_view` turns one into a
+:class:`View` the rest of ``core`` takes: the photo undistorted once (OpenCV, intrinsics
+kept), the part isolated on white by its mask (an alpha channel, the frame's mask file, or
+a ``masks/`` folder) when it has one, resized to the working size with the camera scaled to
+match. Non-square and portrait images keep their aspect.
+
+A capture has no test split of its own: :func:`split_views` holds out every 8th view
+(index 0, 8, 16, ...; the LLFF / mip-NeRF convention) as good test views with their
+cameras, the rest train.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..geometry.camera import Camera
+from ..geometry.distortion import Distortion, undistort
+from .images import DatasetError, Size, read_bytes, resize_array, target_size, to_tensor
+from .views import GOOD, TestItem, View
+
+HOLDOUT_EVERY = 8
+
+
+@dataclass(frozen=True)
+class CaptureFrame:
+    """One photo of a capture: its file, its camera at the file's own size (pinhole
+    intrinsics; the lens's ``distortion`` is removed at load), and its mask file if any
+    (non-zero = the part)."""
+
+    image: Path
+    camera: Camera
+    name: str  # relative to the capture's folder, e.g. "images/000012.png"
+    distortion: Distortion = field(default_factory=Distortion)
+    mask: Path | None = None
+
+
+def decode_with_alpha(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``[H, W, 3]`` float32 RGB in [0, 1] and the alpha ``[H, W]`` (None without one)."""
+    data = read_bytes(path)
+    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if arr is None:
+        raise DatasetError(f"{path}: cannot decode image data")
+    scale = float(np.iinfo(arr.dtype).max) if np.issubdtype(arr.dtype, np.integer) else 1.0
+    img = np.clip(arr.astype(np.float32) / scale, 0.0, 1.0)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    c = img.shape[2]
+    if c not in (1, 2, 3, 4):
+        raise DatasetError(f"{path}: unsupported number of channels {c}")
+    rgb = np.repeat(img[:, :, :1], 3, 2) if c <= 2 else img[:, :, 2::-1]
+    alpha = img[:, :, -1] if c in (2, 4) else None
+    return np.ascontiguousarray(rgb), alpha
+
+
+MASK_DIRS = ("masks", "mask")
+
+
+def folder_mask(root: Path, image: Path) -> Path | None:
+    """``root/masks/<image name>`` or ``root/masks/<stem>.png`` (or ``mask/``), if any."""
+    for d in MASK_DIRS:
+        for cand in (root / d / image.name, root / d / (image.stem + ".png"),
+                     root / d / (image.name + ".png")):
+            if cand.is_file():
+                return cand
+    return None
+
+
+def read_soft_mask(path: Path, image_hw: tuple[int, int]) -> np.ndarray:
+    """A mask file ``[H, W]`` float32 in [0, 1] (grey levels kept: anti-aliased edges);
+    it must have its image's size."""
+    data = read_bytes(path)
+    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if arr is None:
+        raise DatasetError(f"{path}: cannot decode mask image")
+    if arr.ndim == 3:
+        arr = arr[:, :, :3].max(axis=2) if arr.shape[2] >= 3 else arr[:, :, 0]
+    if arr.shape[:2] != image_hw:
+        raise DatasetError(f"{path}: mask is {arr.shape[1]}x{arr.shape[0]} but its image is "
+                           f"{image_hw[1]}x{image_hw[0]}")
+    scale = float(np.iinfo(arr.dtype).max) if np.issubdtype(arr.dtype, np.integer) else 1.0
+    return np.clip(arr.astype(np.float32) / scale, 0.0, 1.0)
+
+
+def load_capture_view(frame: CaptureFrame, size: Size = None) -> View:
+    """The frame's photo as a :class:`View`: undistorted, the part on white where a mask
+    (alpha or mask file) says what the part is, resized to ``size``."""
+    rgb, alpha = decode_with_alpha(frame.image)
+    return finish_view(frame, rgb, alpha, size)
+
+
+def finish_view(frame: CaptureFrame, rgb: np.ndarray, alpha: np.ndarray | None,
+                size: Size = None) -> View:
+    """:func:`load_capture_view` after decoding: ``rgb [H, W, 3]``, ``alpha [H, W]``."""
+    h0, w0 = rgb.shape[:2]
+    cam = frame.camera
+    if (w0, h0) != (cam.width, cam.height):
+        raise DatasetError(f"{frame.image}: image is {w0}x{h0} but its camera says "
+                           f"{cam.width}x{cam.height}")
+    mask = read_soft_mask(frame.mask, (h0, w0)) if frame.mask is not None else alpha
+    rgb = undistort(rgb, cam, frame.distortion)
+    if mask is not None:
+        m = undistort(mask, cam, frame.distortion)[:, :, None]
+        rgb = rgb * m + (1.0 - m)  # the part on white
+    w, h = target_size(w0, h0, size)
+    return View(to_tensor(resize_array(rgb, w, h)), cam.scaled(w, h), frame.name)
+
+
+def split_views(views: list[View], every: int = HOLDOUT_EVERY
+                ) -> tuple[list[View], list[TestItem]]:
+    """(training views, held-out good test items with their cameras): every ``every``-th
+    view in the capture's order (0, 8, 16, ...) is held out."""
+    if len(views) < 2:
+        raise DatasetError(f"a capture needs at least 2 views, got {len(views)}")
+    train = [v for i, v in enumerate(views) if i % every]
+    test = [TestItem(v.image, 0, GOOD, torch.zeros(1, *v.image.shape[1:], dtype=torch.bool),
+                     v.name, v.camera) for i, v in enumerate(views) if i % every == 0]
+    return train, test
