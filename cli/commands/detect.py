@@ -16,6 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", type=existing_path, help="model directory")
     p.add_argument("image", type=existing_path, help="PNG or JPEG")
     p.add_argument("--json", action="store_true", help="one line of JSON")
+    p.add_argument("--background", type=existing_path, metavar="PLATE",
+                   help="a photo of the empty station from the same camera: the "
+                        "part is what differs from it (instead of the model's own)")
     p.add_argument("--overlay", type=output_file, help="write a heatmap-over-image PNG here")
 
 
@@ -29,11 +32,15 @@ def result_summary(res: DetectionResult) -> dict:
                      "translation": res.translation.tolist(),
                      "loss": res.pose.loss, "renders": res.pose.renders,
                      "converged": res.pose.converged},
+            "background": res.background,
+            "exposure": res.exposure.to_dict() if res.exposure is not None else None,
             "timings": res.timings}
 
 
 def run(args: argparse.Namespace) -> int:
     det = Detector.load(args.model)
+    if args.background:
+        det.set_background(read_image(args.background))
     image = read_image(args.image)
     res = det.detect(image)
     if args.overlay:

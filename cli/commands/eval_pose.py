@@ -7,7 +7,7 @@ import json
 
 from core.anomaly import DetectConfig, Detector
 from core.evaluation import evaluate_pose, subset
-from core.io import detect_layout, load_mad_test, load_nerf_test
+from core.io import detect_layout, load_nerf_test, load_test_items
 from core.pose import RefineConfig
 
 from ..main import existing_path, positive_int
@@ -17,7 +17,8 @@ from .eval import log
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", type=existing_path, help="model directory")
     p.add_argument("dataset", type=existing_path,
-                   help="NeRF-synthetic scene, or a generated MAD-like class")
+                   help="NeRF-synthetic scene, a generated MAD-like class, or a capture "
+                   "(its every 8th view)")
     p.add_argument("--split", default="test", help="NeRF split with known poses")
     p.add_argument("--limit", type=positive_int,
                    help="evaluate only N queries (evenly spaced)")
@@ -29,10 +30,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     det = Detector.load(args.model, config=DetectConfig(refine=RefineConfig(method=args.method)))
     size = det.working_size
-    if detect_layout(args.dataset) == "mad":
-        items = load_mad_test(args.dataset, size)
-    else:
+    layout = detect_layout(args.dataset)
+    if layout == "nerf":
         items = load_nerf_test(args.dataset, size, args.split)
+    else:  # MAD's test poses, or a capture's held-out views
+        items = load_test_items(args.dataset, size)
     result = evaluate_pose(det, subset(items, args.limit), None if args.quiet else log)
     result["method"] = args.method
     print(json.dumps(result, indent=None if args.json else 2))

@@ -29,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "totem (near-symmetric); default the four creatures")
     p.add_argument("--plain", action="store_true",
                    help="one colour per part, no surface grain (texture-poor parts)")
+    p.add_argument("--background", choices=["white", "texture"], default=None,
+                   help="texture: training views on textured backdrops with masks "
+                        "(masks/), test views on the station plate background.png")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip()) if args.kinds else None
     config = make(size=args.size, train_views=args.train_views,
                   test_per_type=args.test_per_type, supersample=args.supersample,
-                  kinds=kinds, plain=args.plain or None)
+                  kinds=kinds, plain=args.plain or None, background=args.background)
     try:
         generate(args.out, args.classes, args.seed, config, args.overwrite,
                  progress=lambda s: print(s, flush=True))

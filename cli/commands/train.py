@@ -7,7 +7,7 @@ import json
 import sys
 
 from core.anomaly.calibrate import recall_summary
-from core.io import load_train_views
+from core.io import load_train_views, read_image
 from core.training import TrainConfig, TrainProgress, build_model
 
 from ..main import existing_path, non_negative_int, positive_int
@@ -15,7 +15,8 @@ from ..main import existing_path, non_negative_int, positive_int
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", type=existing_path,
-                   help="a MAD-Sim class folder or a NeRF-synthetic scene folder")
+                   help="a dataset folder: MAD-Sim class, NeRF-synthetic scene, or a capture "
+                        "(nerfstudio transforms.json, COLMAP sparse model, NeuS)")
     p.add_argument("--out", required=True, help="model directory to write")
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
     p.add_argument("--size", type=positive_int, help="working resolution in pixels")
@@ -26,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-calibrate", action="store_true",
                    help="skip the retrieval index and threshold calibration (no detection)")
     p.add_argument("--json", action="store_true", help="print the model metadata as JSON")
+    p.add_argument("--background", type=existing_path, metavar="PLATE",
+                   help="a photo of the empty station from the same camera: the "
+                        "part is what differs from it (kept with the model for detection)")
 
 
 def progress_bar(p: TrainProgress) -> None:
@@ -47,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
     config = TrainConfig.preset(args.preset, size=args.size, iterations=args.iterations,
                                 max_gaussians=args.max_gaussians, seed=args.seed)
     views = load_train_views(args.dataset, config.size)
+    plate = read_image(args.background) if args.background else None
     model = build_model(views, config, progress=progress_bar, device=args.device,
-                        calibrate_model=not args.no_calibrate)
+                        calibrate_model=not args.no_calibrate, background=plate)
     model.save(args.out)
     meta = model.metadata
     if args.json:

@@ -1,7 +1,12 @@
 """The detector: one loaded product model turns one image into a result.
 
-Stages (each timed): decode (when given bytes), coarse pose search, fine refinement, and
-scoring (render at the refined pose, feature comparison, threshold). Everything a query
+Stages (each timed): decode (when given bytes), isolating the part from its background
+(:mod:`core.io.foreground`: a stored plate, or a uniform border), coarse pose search, fine
+refinement, and scoring (render at the refined pose, exposure correction of the query onto
+the render, :mod:`.exposure`; feature comparison, threshold). With a background, the map
+counts only inside the render's silhouette at the refined pose, widened by
+``SILHOUETTE_MARGIN`` of the map's side (a burr sticks out of it, a missing piece lies in
+it), so that the background never scores. Everything a query
 needs (cloud, views, descriptors, feature extractor, thresholds) is loaded once and
 reused; ``detect`` is safe to call from several threads at once (it only reads shared
 state; the lazily filled SIFT cache of the coarse search is guarded by a lock).
@@ -19,10 +24,12 @@ import torch
 from kornia.morphology import opening
 from torch import Tensor
 
+from ..io.foreground import isolate
 from ..io.images import decode_image, resize_image
 from ..io.model_dir import ProductModel
 from ..pose import CoarseConfig, CoarseSearch, PoseResult, RefineConfig, refine
 from ..splat.raster import render
+from .exposure import Exposure, correct, fit_exposure, part_pixels
 from .features import FeatureExtractor
 from .score import FEATURE_DISTANCES, combine_terms, error_terms, resize_map
 
@@ -57,6 +64,8 @@ class DetectionResult:
     render: Tensor | None = None  # [3, h, w] the anomaly-free render at the working size
     pose_agreement: float = float("nan")  # share of the part's pixels render and query agree on
     reason: str | None = None  # why the label is "uncertain"
+    exposure: Exposure | None = None  # the query's exposure relative to the render
+    background: str = "white"  # how the part was isolated (core.io.foreground's rules)
 
     @property
     def cam_to_world(self) -> Tensor:
@@ -85,6 +94,28 @@ FOREGROUND = 0.04  # a pixel differs from the white background by more than this
 
 
 MAX_DEFECT_SHARE = 0.5  # compact disagreement over more of the part than this: a lost pose
+SILHOUETTE_MARGIN = 0.04  # share of the map's side the silhouette is widened by
+
+
+@dataclass
+class Comparison:
+    """A query against the render at its pose: the map's terms ``[1, 1 + L, S, S]``, the
+    render ``[3, h, w]`` and its alpha ``[h, w]``, the query after exposure correction
+    ``[3, h, w]`` and that correction."""
+
+    terms: Tensor
+    rendered: Tensor
+    alpha: Tensor
+    query: Tensor
+    exposure: Exposure
+
+
+def silhouette_region(alpha: Tensor, size: int) -> Tensor:
+    """``[S, S]`` float 0/1: the render's silhouette (``alpha [h, w]`` > 0.5) at the map's
+    size, widened by ``SILHOUETTE_MARGIN`` of its side."""
+    a = resize_map(alpha, (size, size))
+    k = 2 * max(1, round(SILHOUETTE_MARGIN * size)) + 1
+    return torch.nn.functional.max_pool2d((a > 0.5).float()[None, None], k, 1, k // 2)[0, 0]
 
 
 def pose_agreement(query: Tensor, rendered: Tensor) -> float:
@@ -124,6 +155,9 @@ class Detector:
         self.background = torch.ones(3, device=self.device)
         cam = model.train_views[0].camera
         self.working_size = (cam.width, cam.height)
+        self.plate: Tensor | None = None
+        if model.background is not None:
+            self.set_background(model.background)
         self.apply_calibration(model.metadata.get("calibration", {}))
 
     def apply_calibration(self, cal: dict) -> None:
@@ -202,6 +236,16 @@ class Detector:
                              f"{ww}:{wh}")
         return resize_image(image.to(self.device, torch.float32), ww, wh).clamp(0, 1)
 
+    def set_background(self, plate: Tensor | None) -> None:
+        """The station's background plate ``[3, H, W]`` (any size of the views' aspect;
+        ``None``: the uniform-border rule)."""
+        self.plate = None if plate is None else self.working_image(plate)
+
+    def isolate(self, query: Tensor) -> tuple[Tensor, Tensor, str]:
+        """``query`` (working size) as the part on white: (image, alpha ``[h, w]``, rule)."""
+        iso = isolate(query, self.plate)
+        return iso.image, iso.alpha, iso.rule
+
     def estimate_pose(self, query: Tensor) -> tuple[PoseResult, dict[str, float]]:
         """Pose of ``query`` at the working size: coarse search, then refinement."""
         t0 = time.perf_counter()
@@ -216,13 +260,28 @@ class Detector:
         return pose, {"coarse": t1 - t0, "refine": time.perf_counter() - t1}
 
     @torch.no_grad()
+    def compare(self, query: Tensor, pose: PoseResult,
+                query_alpha: Tensor | None = None) -> Comparison:
+        """``query`` (working size, the part on white; its part pixels ``query_alpha
+        [h, w]``, default: not white) against the render at ``pose``, after correcting the
+        query's exposure onto the render's."""
+        cam = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
+        out = render(self.cloud, cam.to(self.device), self.background)
+        rendered, alpha = out.image.clamp(0, 1), out.alpha[0]
+        exposure = fit_exposure(query, rendered, part_pixels(query, rendered, alpha))
+        if exposure.significant:
+            part = (query_alpha if query_alpha is not None
+                    else ((1 - query).amax(0) > 0.02).float())
+            query = correct(query, exposure, part)
+        terms = error_terms(query, rendered, self.extractor, size=self.config.score_size,
+                            feature_distance=self.feature_distance)
+        return Comparison(terms, rendered, alpha, query, exposure)
+
     def error_terms(self, query: Tensor, pose: PoseResult) -> tuple[Tensor, Tensor]:
         """Unweighted map terms ``[1, 1 + L, S, S]`` of ``query`` (working size) against the
-        render at ``pose``, and that render ``[3, h, w]``."""
-        cam = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
-        rendered = render(self.cloud, cam.to(self.device), self.background).image.clamp(0, 1)
-        return error_terms(query, rendered, self.extractor, size=self.config.score_size,
-                           feature_distance=self.feature_distance), rendered
+        render at ``pose`` (:meth:`compare`), and that render ``[3, h, w]``."""
+        c = self.compare(query, pose)
+        return c.terms, c.rendered
 
     def combine(self, terms: Tensor, weights: list[float] | None = None) -> Tensor:
         """Anomaly map ``[S, S]`` from the terms, with ``weights`` (RGB, then each layer;
@@ -231,22 +290,21 @@ class Detector:
         return combine_terms(terms, 1.0 if w is None else w[0], None if w is None else w[1:],
                              self.config.blur_sigma)[0]
 
-    def score(self, query: Tensor, pose: PoseResult) -> tuple[Tensor, Tensor]:
-        """Anomaly map ``[S, S]`` of ``query`` (working size) against the render at
-        ``pose``, and that render ``[3, h, w]``."""
-        terms, rendered = self.error_terms(query, pose)
-        return self.combine(terms), rendered
-
     def detect(self, image: Tensor, *, decode_seconds: float = 0.0) -> DetectionResult:
         """One image ``[3, H, W]`` in [0, 1], any size of the views' aspect."""
         t0 = time.perf_counter()
         h, w = image.shape[-2:]
-        query = self.working_image(image)
-        pose, timings = self.estimate_pose(query)
+        query, query_alpha, rule = self.isolate(self.working_image(image))
+        timings = {"isolate": time.perf_counter() - t0}
+        pose, pose_timings = self.estimate_pose(query)
+        timings.update(pose_timings)
         t1 = time.perf_counter()
-        amap, rendered = self.score(query, pose)
+        c = self.compare(query, pose, query_alpha)
+        amap, rendered = self.combine(c.terms), c.rendered
+        if rule in ("plate", "border"):  # the background never scores
+            amap = amap * silhouette_region(c.alpha, amap.shape[-1])
         score = float(amap.max())
-        agreement = pose_agreement(query, rendered)
+        agreement = pose_agreement(c.query, rendered)
         full_map = resize_map(amap, (h, w)).cpu()
         reason = None
         if self.calibrated:
@@ -266,7 +324,7 @@ class Detector:
         timings["decode"] = decode_seconds
         timings["total"] = time.perf_counter() - t0 + decode_seconds
         return DetectionResult(score, norm, label, full_map, mask, pose, timings, rendered,
-                               agreement, reason)
+                               agreement, reason, c.exposure, rule)
 
     @torch.no_grad()
     def detect_without_pose(self, image: Tensor) -> tuple[float, Tensor]:

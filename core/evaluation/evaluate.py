@@ -149,9 +149,13 @@ def evaluate_detection(detector, items: list[TestItem],
         s = [scores[i] for i in idx]
         lab = [labels[i] for i in idx]
         out = {"images": len(idx), "good_images": len(idx) - sum(lab),
-               "defective_images": sum(lab), "image_auroc": image_auroc(s, lab),
-               "pixel_auroc": pixel_auroc([maps[i] for i in idx], [masks[i] for i in idx]),
-               "aupro": aupro([maps[i] for i in idx], [masks[i] for i in idx])}
+               "defective_images": sum(lab)}
+        if 0 < sum(lab) < len(lab):  # rankings need both kinds (a capture has good ones only)
+            out.update(image_auroc=image_auroc(s, lab),
+                       pixel_auroc=pixel_auroc([maps[i] for i in idx], [masks[i] for i in idx]),
+                       aupro=aupro([maps[i] for i in idx], [masks[i] for i in idx]))
+        else:
+            out.update(image_auroc=None, pixel_auroc=None, aupro=None)
         if decided:
             out.update(verdict_rates([verdicts[i] for i in idx], lab))
         return out

@@ -9,6 +9,8 @@ Layout of a model directory::
                      Gaussian count, and whatever later stages add (thresholds, ...)
     extras/*.pt      tensors later stages attach (e.g. retrieval descriptors)
     calibration.png  the calibration report for people (scores, thresholds, examples)
+    background.png   optional: the station's background plate (an empty-station photo
+                     from the line's camera), used to isolate the part in every query
 
 Writes are atomic: everything goes to a temporary sibling directory that is renamed over
 the target, so a crash leaves either the old model or the new one, never half of one.
@@ -36,6 +38,7 @@ from .jsonio import shared_mode, write_json_atomic
 from .views import View
 
 FORMAT_VERSION = 1
+BACKGROUND = "background.png"
 
 
 @dataclass
@@ -46,6 +49,7 @@ class ProductModel:
     metadata: dict = field(default_factory=dict)
     extras: dict[str, Tensor] = field(default_factory=dict)
     files: dict[str, bytes] = field(default_factory=dict)  # written beside model.json (reports)
+    background: Tensor | None = None  # [3, H, W] the station's background plate
 
     @property
     def views(self) -> list[View]:
@@ -83,6 +87,8 @@ class ProductModel:
         write_json_atomic(d / "views.json", entries)
         for name, data in self.files.items():
             (d / name).write_bytes(data)
+        if self.background is not None:
+            write_png(d / BACKGROUND, self.background)
         if self.extras:
             (d / "extras").mkdir()
             for key, t in self.extras.items():
@@ -96,6 +102,21 @@ class ProductModel:
         meta = dict(self.metadata)
         meta["format_version"] = FORMAT_VERSION
         write_json_atomic(Path(directory) / "model.json", meta)
+
+    @staticmethod
+    def save_background(directory: str | Path, plate: Tensor | None) -> None:
+        """Store (or with ``None`` remove) the background plate ``[3, H, W]`` of the model
+        in ``directory``, atomically."""
+        path = Path(directory) / BACKGROUND
+        if plate is None:
+            path.unlink(missing_ok=True)
+            return
+        tmp = path.with_name(f".{os.getpid()}.tmp.{BACKGROUND}")  # the suffix picks PNG
+        try:
+            write_png(tmp, plate)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     @staticmethod
     def load(directory: str | Path) -> ProductModel:
@@ -113,7 +134,8 @@ class ProductModel:
             view = View(img, Camera.from_dict(e["camera"]), e["name"])
             (held if e["split"] == "holdout" else train).append(view)
         extras = {p.stem: torch.load(p, weights_only=True) for p in sorted((d / "extras").glob("*.pt"))}
-        return ProductModel(cloud, train, held, meta, extras)
+        plate = read_image(d / BACKGROUND) if (d / BACKGROUND).is_file() else None
+        return ProductModel(cloud, train, held, meta, extras, background=plate)
 
 
 def software_versions() -> dict:

@@ -25,6 +25,13 @@ class SynthConfig:
     kinds: tuple[str, ...] = ()  # creature kinds to draw from (empty: the four creatures);
     # "bar" (thin) and "totem" (near-symmetric) are the hard parts of core.synth.creature
     plain: bool = False  # one colour for the whole part, no surface grain
+    # "white", or "texture": training views on textured backdrops with masks (masks/<i>.png),
+    # test views on one station plate (background.png) (core.synth.backdrop)
+    background: str = "white"
+
+    def __post_init__(self) -> None:
+        if self.background not in ("white", "texture"):
+            raise ValueError(f"background must be 'white' or 'texture', got {self.background!r}")
 
     @staticmethod
     def cpu(**kw) -> SynthConfig:

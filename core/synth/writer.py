@@ -48,6 +48,7 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..io.images import write_png
 from ..io.jsonio import write_json_atomic
+from .backdrop import backdrop, composite
 from .cameras import random_camera, training_cameras
 from .config import SynthConfig
 from .creature import Brick, Creature, make_creature
@@ -96,20 +97,34 @@ def generate_class(out: str | Path, index: int, seed: int = 0,
     if config.plain:
         look = replace(look, grain=0.0)
 
+    textured = config.background == "texture"
+    bg_rng = np.random.default_rng([seed, index, 2])  # apart: the objects stay the same
+    plate = backdrop(bg_rng, config.size, config.size) if textured else None
+
     def cast(scene, cam):
         return ray_cast(scene, cam, ss, look)
 
+    def photo(out):  # what the camera sees at the station (the test views)
+        return composite(out.rgb, out.alpha, plate) if textured else out.rgb
+
     frames = []
     for i, cam in enumerate(training_cameras(config)):
-        _png(root / "train" / "good" / f"{i}.png", cast(intact, cam).rgb)
+        out = cast(intact, cam)
+        rgb = out.rgb
+        if textured:  # each view somewhere else, with its mask
+            rgb = composite(out.rgb, out.alpha, backdrop(bg_rng, config.size, config.size))
+            _png(root / "masks" / f"{i}.png", out.alpha)
+        _png(root / "train" / "good" / f"{i}.png", rgb)
         frames.append(_frame(f"train/good/{i}.png", cam))
+    if textured:
+        _png(root / "background.png", plate)
     write_json_atomic(root / "transforms.json", {"camera_angle_x": config.fov_x, "frames": frames})
 
     test_frames, defects = [], {}
     for n in range(config.test_per_type):
         cam = random_camera(rng, config)
         name = f"test/good/{n}.png"
-        _png(root / name, cast(intact, cam).rgb)
+        _png(root / name, photo(cast(intact, cam)))
         test_frames.append(_frame(name, cam))
     for kind in config.types:
         for n in range(config.test_per_type):
@@ -127,7 +142,7 @@ def generate_class(out: str | Path, index: int, seed: int = 0,
             else:  # pragma: no cover
                 raise RuntimeError(f"{root}: no visible {kind} defect after 200 draws")
             name = f"test/{kind}/{n}.png"
-            _png(root / name, out.rgb)
+            _png(root / name, photo(out))
             _png(root / "ground_truth" / kind / f"{n}_mask.png", mask.astype(np.float64))
             test_frames.append(_frame(name, cam))
             defects[name] = {**defect.describe(), "attempts": attempt + 1,

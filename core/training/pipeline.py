@@ -13,8 +13,9 @@ import torch
 from ..anomaly.calibrate import calibrate
 from ..anomaly.detect import Detector
 from ..evaluation.report import calibration_report
-from ..io.images import png_bytes
-from ..io.model_dir import ProductModel, software_versions
+from ..io.foreground import isolate_views
+from ..io.images import png_bytes, resize_image
+from ..io.model_dir import BACKGROUND, ProductModel, software_versions
 from ..io.views import View
 from .config import TrainConfig
 from .train import TrainingCancelled, TrainProgress, train_cloud
@@ -44,11 +45,21 @@ def quality_warnings(result) -> list[str]:
 def build_model(views: list[View], config: TrainConfig | None = None, *,
                 progress: Callable[[TrainProgress], None] | None = None,
                 should_stop: Callable[[], bool] | None = None,
-                device: str | torch.device = "cpu", calibrate_model: bool = True) -> ProductModel:
-    """Train the cloud, index the training views for coarse search, and calibrate the
-    thresholds on the held-out views (``calibrate_model=False`` skips the last two)."""
+                device: str | torch.device = "cpu", calibrate_model: bool = True,
+                background: torch.Tensor | None = None) -> ProductModel:
+    """Isolate the part in each view (:func:`core.io.foreground.isolate_views`: masks were
+    applied at load; else the ``background`` plate ``[3, H, W]`` or a uniform border),
+    train the cloud, index the training views for coarse search, and calibrate the
+    thresholds on the held-out views (``calibrate_model=False`` skips the last two). The
+    plate is kept with the model: detection isolates every query with it."""
     config = config or TrainConfig.cpu()
     start = time.perf_counter()
+    views, rules = isolate_views(views, background)
+    warnings = []
+    if rules.get("none"):
+        warnings.append(f"{rules['none']} of {len(views)} views show a background that is "
+                        f"neither white nor uniform, and no plate was given: the cloud will "
+                        f"model it as part of the product (give masks or a background plate)")
     result = train_cloud(views, config, progress=progress, should_stop=should_stop, device=device)
     cloud = result.cloud.to("cpu")
     meta = {
@@ -67,10 +78,17 @@ def build_model(views: list[View], config: TrainConfig | None = None, *,
             "densify_added": result.added,
             "densify_pruned": result.pruned,
             "history": result.history,
-            "warnings": quality_warnings(result),
+            "warnings": quality_warnings(result) + warnings,
+            "background_rules": rules,
         },
     }
-    model = ProductModel(cloud, result.train_views, result.holdout_views, meta)
+    plate = None
+    if background is not None:
+        w, h = result.train_views[0].image.shape[-1], result.train_views[0].image.shape[-2]
+        plate = resize_image(background.float(), w, h).clamp(0, 1)
+        meta["background"] = {"file": BACKGROUND, "width": w, "height": h}
+    model = ProductModel(cloud, result.train_views, result.holdout_views, meta,
+                         background=plate)
     if calibrate_model:
         detector = Detector(model, device=device)  # computes the retrieval descriptors
         if should_stop is not None and should_stop():

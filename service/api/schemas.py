@@ -127,6 +127,9 @@ class Model(BaseModel):
     size: Optional[int] = Field(None, description="working resolution (width, pixels)")
     thresholds: Thresholds
     job_id: Optional[str] = None
+    background_plate: Optional[str] = Field(
+        None, description="`WxH` of the station's background plate used by every detection "
+                          "(`PUT /models/{id}/background`); null without one")
     warnings: list[str] = Field(default_factory=list,
                                 description="what is wrong with the trained model (a held-out "
                                             "PSNR far below the run's best, or below a floor)")
@@ -170,6 +173,15 @@ class Pose(BaseModel):
     translation: list[float] = Field(description="camera centre in world coordinates")
 
 
+class Exposure(BaseModel):
+    """A per-channel affine map, image ~ gain * render + offset, fitted on the part's
+    agreeing pixels."""
+
+    gain: list[float] = Field(min_length=3, max_length=3, description="R, G, B")
+    offset: list[float] = Field(min_length=3, max_length=3, description="R, G, B, in [0, 1] units")
+    pixels: int = Field(description="pixels the fit used (0: too few, no correction)")
+
+
 class Detection(BaseModel):
     """The answer for one inspected image."""
 
@@ -202,7 +214,15 @@ class Detection(BaseModel):
         None, description="anomaly map, 8-bit grey PNG, base64; grey level g stands for "
                           "g / 255 * anomaly_map_max")
     anomaly_map_max: float = Field(description="anomaly-map value of grey level 255")
-    timings: dict[str, float] = Field(description="seconds per stage: decode, coarse, "
+    background: Literal["white", "plate", "border", "none"] = Field(
+        "white", description="how the part was told from its background: `white` (already "
+                             "on white), `plate` (the model's station plate), `border` (a "
+                             "uniform background estimated from the image border), `none` "
+                             "(neither: compared as it is)")
+    exposure: Optional[Exposure] = Field(
+        None, description="the image's exposure relative to the model's render, removed "
+                          "before scoring")
+    timings: dict[str, float] = Field(description="seconds per stage: decode, isolate, coarse, "
                                                   "refine, score, encode, wait, total")
     request_id: Optional[str] = None
 

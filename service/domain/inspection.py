@@ -46,6 +46,8 @@ class Inspection:
     mask_png: Optional[bytes]
     anomaly_map_png: Optional[bytes]
     timings: dict[str, float]  # seconds per stage
+    background: str = "white"  # how the part was isolated (core.io.foreground's rules)
+    exposure: Optional[dict] = None  # {gain [3], offset [3], pixels}
     mask: Optional[np.ndarray] = None  # [h, w] bool at the decoded size (want_arrays)
     anomaly_map: Optional[np.ndarray] = None  # [h, w] float32 at the decoded size
 
@@ -127,4 +129,6 @@ def inspect(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
         anomalous_fraction=anomalous_fraction, anomaly_map_max=vmax,
         mask_png=mask_png, anomaly_map_png=map_png,
         timings={k: round(v, 6) for k, v in timings.items()},
+        background=result.background,
+        exposure=result.exposure.to_dict() if result.exposure is not None else None,
         mask=mask > 0 if want_arrays else None, anomaly_map=amap if want_arrays else None)

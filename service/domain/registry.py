@@ -447,6 +447,43 @@ class ModelRegistry:
             if entry.detector is not None:
                 entry.detector.model.metadata["overrides"] = dict(overrides)
 
+    # --- background plate ------------------------------------------------------------------
+    def set_background(self, entry: ModelEntry, data: bytes | None) -> None:
+        """Store the station plate (image bytes; ``None`` removes it) with the model, in
+        force for its next detection here and, through ``model.json``, on every replica."""
+        from core.io import decode_image
+        from core.io.model_dir import ProductModel
+
+        det = self.detector(entry)
+        plate = None
+        if data is not None:
+            try:
+                plate = det.working_image(decode_image(data, source="background plate"))
+            except ValueError as exc:
+                raise BadInput(f"background plate not accepted: {exc}",
+                               kind="invalid-image") from exc
+        if plate is None and "background" not in entry.metadata:
+            raise NotFound(f"model {entry.id} has no background plate",
+                           kind="background-not-found")
+        with entry.gate.exclusive(), entry.load_lock:
+            self._check_registered(entry)
+            ProductModel.save_background(entry.path, plate)
+            meta = dict(entry.metadata)
+            if plate is None:
+                meta.pop("background", None)
+            else:
+                meta["background"] = {"file": "background.png", "width": plate.shape[-1],
+                                      "height": plate.shape[-2]}
+            try:
+                write_json_atomic(entry.path / "model.json", meta, create_parent=False)
+            except FileNotFoundError:
+                raise _not_found(entry.id) from None
+            entry.metadata = meta
+            entry.signature = _signature(entry.path)
+            if entry.detector is not None:
+                entry.detector.set_background(plate)
+                entry.detector.model.metadata = dict(meta)
+
     def _check_registered(self, entry: ModelEntry) -> None:
         with self._lock:
             if self._entries.get(entry.id) is not entry:

@@ -434,3 +434,50 @@ def test_detect_flow_and_concurrency(tmp_path, trained, synth_class):
                 assert (await c.get(f"/models/{mid}")).json()["loaded"]
 
     asyncio.run(run())
+
+
+def test_background_plate_is_stored_used_and_removed(tmp_path, trained, synth_class):
+    """A station plate: stored with the model (PUT), used by every detection (the part told
+    from a textured background), kept over a restart, removed (DELETE); bad plates are 4xx."""
+    from tests.core.io.test_foreground import texture
+
+    root = tmp_path / "svc"
+    shutil.copytree(trained["root"], root)
+    mid = trained["model_id"]
+    good = cv2.imread(str(synth_class / "test" / "good" / "0.png"))[:, :, ::-1] / 255.0
+    plate = texture(32, 32, seed=5).permute(1, 2, 0).numpy()
+    part = (1 - good).max(axis=2, keepdims=True) > 0.04
+    on_plate = np.where(part, good, plate)
+    def to_png(rgb):
+        return png((np.clip(rgb[:, :, ::-1], 0, 1) * 255 + 0.5).astype(np.uint8))
+
+    with client(root) as c:
+        is_problem(c.get(f"/models/{mid}/background"), 404)
+        is_problem(c.delete(f"/models/{mid}/background"), 404)
+        is_problem(c.put(f"/models/{mid}/background", content=b"not an image",
+                         headers={"content-type": "image/png"}), 415)
+        is_problem(c.put(f"/models/{mid}/background", content=to_png(np.ones((16, 40, 3))),
+                         headers={"content-type": "image/png"}), 422)  # another aspect
+        is_problem(c.put("/models/nope/background", content=to_png(plate),
+                         headers={"content-type": "image/png"}), 404)
+        r = c.post(f"/models/{mid}/detect", content=to_png(on_plate),
+                   headers={"content-type": "image/png"})
+        assert r.status_code == 200 and r.json()["background"] == "none"
+        r = c.put(f"/models/{mid}/background", files={"image": ("plate.png", to_png(plate))})
+        assert r.status_code == 200, r.text
+        assert r.json()["background_plate"] == "32x32"
+    with client(root) as c:  # kept over a restart
+        assert c.get(f"/models/{mid}").json()["background_plate"] == "32x32"
+        stored = c.get(f"/models/{mid}/background")
+        assert stored.headers["content-type"] == "image/png"
+        assert cv2.imdecode(np.frombuffer(stored.content, np.uint8), 1).shape == (32, 32, 3)
+        r = c.post(f"/models/{mid}/detect", content=to_png(on_plate),
+                   headers={"content-type": "image/png"})
+        out = r.json()
+        assert r.status_code == 200 and out["background"] == "plate", r.text
+        assert out["exposure"] is not None and len(out["exposure"]["gain"]) == 3
+        assert c.delete(f"/models/{mid}/background").status_code == 204
+        assert c.get(f"/models/{mid}").json()["background_plate"] is None
+        r = c.post(f"/models/{mid}/detect", content=to_png(on_plate),
+                   headers={"content-type": "image/png"})
+        assert r.json()["background"] == "none"

@@ -89,7 +89,7 @@ async def detect_with_model(
         include_mask: Optional[bool] = Query(None, description="include the mask "
                                                                 "(default true)")) -> Detection:
     entry = registry.get(model_id)
-    data, fields = await _read_image(request, settings, allow_model=False)
+    data, fields = await read_image_request(request, settings, allow_model=False)
     return await _detect(request, response, entry, data, fields, settings, registry, metrics,
                          include_map, include_mask)
 
@@ -108,7 +108,7 @@ async def detect(
                                                                "(default true)"),
         include_mask: Optional[bool] = Query(None, description="include the mask "
                                                                 "(default true)")) -> Detection:
-    data, fields = await _read_image(request, settings, allow_model=True)
+    data, fields = await read_image_request(request, settings, allow_model=True)
     ref = fields.get("model") or model
     if not ref:
         raise bad_input("say which model: a 'model' field or query parameter with a model "
@@ -118,8 +118,10 @@ async def detect(
                          include_map, include_mask)
 
 
-async def _read_image(request: Request, settings: Settings, allow_model: bool
-                      ) -> tuple[bytes, dict]:
+async def read_image_request(request: Request, settings: Settings, allow_model: bool
+                             ) -> tuple[bytes, dict]:
+    """The one image of a request (a multipart `image` part, or an image/png|jpeg body),
+    checked; (bytes, the form's other fields + `_name`, `_size`)."""
     mt = media_type(request)
     if mt == "multipart/form-data":
         form = await read_form(request, max_files=1, max_fields=8)
@@ -212,7 +214,8 @@ async def _detect(request: Request, response: Response, entry: ModelEntry, data:
                   translation=out.translation),
         anomalous_fraction=out.anomalous_fraction, anomaly_map_max=out.anomaly_map_max,
         mask_png=_b64(out.mask_png), anomaly_map_png=_b64(out.anomaly_map_png),
-        timings=out.timings, request_id=getattr(request.state, "request_id", None))
+        background=out.background, exposure=out.exposure, timings=out.timings,
+        request_id=getattr(request.state, "request_id", None))
 
 
 def _b64(png: bytes | None) -> str | None:

@@ -10,6 +10,7 @@ from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
 from core.io.jsonio import json_number
+from core.io.model_dir import BACKGROUND
 
 from ...domain.errors import NotFound
 from ...domain.intake import TrainingRequest, submit_training
@@ -75,6 +76,11 @@ TRAIN_BODY = {
 }
 
 
+def _plate_size(meta: dict) -> str | None:
+    b = meta.get("background")
+    return f"{b.get('width')}x{b.get('height')}" if isinstance(b, dict) else None
+
+
 def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
     meta = entry.metadata
     t = meta.get("training") or {}
@@ -93,6 +99,7 @@ def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
                  iterations=t.get("iterations"), views=views, size=cfg.get("size"),
                  thresholds=Thresholds(**registry.thresholds(entry)),
                  job_id=meta.get("job_id"),
+                 background_plate=_plate_size(meta),
                  warnings=[str(w) for w in t.get("warnings") or []])
 
 
@@ -222,3 +229,53 @@ async def get_cloud(model_id: str, registry: RegistryDep) -> Response:
     name = f"{entry.product}-v{entry.version}.ply"
     return Response(data, media_type="application/octet-stream",
                     headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+_PLATE_BODY = {"required": True, "content": {
+    "image/png": {"schema": {"type": "string", "format": "binary"}},
+    "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+    "multipart/form-data": {"schema": {"type": "object", "required": ["image"], "properties": {
+        "image": {"type": "string", "format": "binary"}}}}}}
+
+
+@router.put("/{model_id}/background", response_model=Model, dependencies=[MANAGE],
+            summary="Store the station's background plate for every detection",
+            description="A photo of the empty station from the line's camera (the views' "
+                        "aspect). Every detection with this model then tells the part from "
+                        "what differs from the plate (after matching its exposure), and "
+                        "scores only inside the part's silhouette. Persisted with the model.",
+            openapi_extra={"requestBody": _PLATE_BODY},
+            responses=responses(400, 404, 409, 413, 415, 422))
+async def put_background(model_id: str, request: Request, registry: RegistryDep,
+                         settings: SettingsDep) -> Model:
+    from .detect import read_image_request
+
+    entry = registry.get(model_id)
+    data, _ = await read_image_request(request, settings, allow_model=False)
+    await asyncio.to_thread(registry.set_background, entry, data)
+    return model_view(entry, registry)
+
+
+@router.get("/{model_id}/background", summary="The model's background plate (PNG)",
+            dependencies=[DETECT], response_class=Response,
+            responses={200: {"description": "the plate at the working size",
+                             "content": {"image/png": {"schema": {"type": "string",
+                                                                  "format": "binary"}}}},
+                       **responses(404, 422)})
+async def get_background(model_id: str, registry: RegistryDep) -> Response:
+    entry = registry.get(model_id)
+    try:
+        data = await asyncio.to_thread((entry.path / BACKGROUND).read_bytes)
+    except OSError:
+        raise NotFound(f"model {model_id} has no background plate",
+                       kind="background-not-found") from None
+    return Response(data, media_type="image/png")
+
+
+@router.delete("/{model_id}/background", status_code=204, dependencies=[MANAGE],
+               summary="Remove the background plate (back to the uniform-border rule)",
+               responses=responses(404, 409, 422), response_class=Response)
+async def delete_background(model_id: str, registry: RegistryDep) -> Response:
+    entry = registry.get(model_id)
+    await asyncio.to_thread(registry.set_background, entry, None)
+    return Response(status_code=204)

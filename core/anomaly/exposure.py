@@ -1,0 +1,76 @@
+"""Lighting and exposure drift between the training photos and a query.
+
+Before scoring, the query's part pixels are mapped onto the render's exposure by an affine
+map per channel, ``query ~ gain * render + offset``, fitted by least squares on the pixels
+where both show the part and agree (iteratively: pixels whose residual is over 3 robust
+sigmas, such as a defect, are dropped, twice). A global change of brightness, contrast or
+white balance is removed; a local stain is not (too few pixels to move the fit, and they are
+dropped as outliers). The correction is reported with every result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..io.foreground import fit_affine
+
+MIN_PIXELS = 64  # fewer shared part pixels: no correction
+MAX_GAIN_CHANGE = 0.5  # |gain - 1| beyond this is not a lighting drift: no correction
+SIGNIFICANT = 0.01  # |gain - 1| or |offset| above this in some channel: worth applying
+
+
+@dataclass
+class Exposure:
+    gain: Tensor  # [3]
+    offset: Tensor  # [3]
+    pixels: int  # how many pixels the fit used
+
+    @staticmethod
+    def identity(device=None) -> Exposure:
+        return Exposure(torch.ones(3, device=device), torch.zeros(3, device=device), 0)
+
+    @property
+    def significant(self) -> bool:
+        return bool(((self.gain - 1).abs() > SIGNIFICANT).any()
+                    or (self.offset.abs() > SIGNIFICANT).any())
+
+    def to_dict(self) -> dict:
+        return {"gain": [round(float(g), 4) for g in self.gain],
+                "offset": [round(float(o), 4) for o in self.offset], "pixels": self.pixels}
+
+
+def part_pixels(query: Tensor, rendered: Tensor, alpha: Tensor) -> Tensor:
+    """``[H, W]`` bool: where the render is solidly the part (``alpha [1|H, W]`` > 0.95) and
+    the query is not the white background."""
+    return (alpha.reshape(query.shape[-2:]) > 0.95) & ((1 - query).amax(0) > 0.02)
+
+
+def fit_exposure(query: Tensor, rendered: Tensor, region: Tensor) -> Exposure:
+    """The affine map per channel from ``rendered [3, H, W]`` to ``query [3, H, W]`` on the
+    pixels of ``region [H, W]`` (bool), robust to a defect."""
+    keep = region.clone()
+    if int(keep.sum()) < MIN_PIXELS:
+        return Exposure.identity(query.device)
+    for _ in range(3):
+        gain, offset = fit_affine(rendered[:, keep], query[:, keep])
+        resid = (query - gain[:, None, None] * rendered - offset[:, None, None]).abs().amax(0)
+        r = resid[keep]
+        mad = (r - r.median()).abs().median()
+        new = region & (resid <= r.median() + 3 * 1.4826 * mad.clamp_min(0.005))
+        if int(new.sum()) < MIN_PIXELS or torch.equal(new, keep):
+            break
+        keep = new
+    if ((gain - 1).abs() > MAX_GAIN_CHANGE).any():
+        return Exposure.identity(query.device)
+    return Exposure(gain, offset, int(keep.sum()))
+
+
+def correct(query: Tensor, exposure: Exposure, part: Tensor) -> Tensor:
+    """``query [3, H, W]`` with its part pixels (``part [H, W]`` float in [0, 1]) mapped onto
+    the render's exposure, ``(query - offset) / gain``; the background stays as it is."""
+    g, o = exposure.gain[:, None, None], exposure.offset[:, None, None]
+    fixed = ((query - o) / g.clamp_min(1e-3)).clamp(0, 1)
+    return query + part[None] * (fixed - query)

@@ -1,0 +1,28 @@
+"""The per-channel exposure fit: global changes removed, a local defect kept."""
+
+import torch
+
+from core.anomaly.exposure import correct, fit_exposure
+
+
+def test_a_global_change_is_fitted_despite_a_defect_and_removed():
+    g = torch.Generator().manual_seed(0)
+    render = 0.2 + 0.6 * torch.rand(3, 40, 40, generator=g)
+    gain, offset = torch.tensor([0.8, 0.85, 0.78]), torch.tensor([0.02, -0.01, 0.03])
+    query = gain[:, None, None] * render + offset[:, None, None]
+    query[:, 5:12, 5:12] = torch.tensor([1.0, 0.0, 1.0])[:, None, None]  # a stain
+    region = torch.ones(40, 40, dtype=torch.bool)
+    e = fit_exposure(query, render, region)
+    assert torch.allclose(e.gain, gain, atol=0.01) and torch.allclose(e.offset, offset, atol=0.01)
+    assert e.significant and e.pixels < 40 * 40 - 40  # the stain was left out
+    fixed = correct(query, e, torch.ones(40, 40))
+    assert (fixed[:, 20:, 20:] - render[:, 20:, 20:]).abs().max() < 0.02
+    assert (fixed[:, 5:12, 5:12] - render[:, 5:12, 5:12]).abs().amax(0).min() > 0.2
+
+
+def test_no_change_is_not_significant_and_too_few_pixels_fit_nothing():
+    render = torch.rand(3, 20, 20)
+    assert not fit_exposure(render, render, torch.ones(20, 20, dtype=torch.bool)).significant
+    few = torch.zeros(20, 20, dtype=torch.bool)
+    few[:3, :3] = True
+    assert fit_exposure(render * 0.5, render, few).pixels == 0
