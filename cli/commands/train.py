@@ -8,6 +8,7 @@ import sys
 
 from core.anomaly.calibrate import recall_summary
 from core.io import load_train_views, read_image
+from core.io.layouts import capture_similarity, seed_points
 from core.training import TrainConfig, TrainProgress, build_model
 
 from ..main import existing_path, non_negative_int, positive_int
@@ -27,6 +28,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-calibrate", action="store_true",
                    help="skip the retrieval index and threshold calibration (no detection)")
     p.add_argument("--json", action="store_true", help="print the model metadata as JSON")
+    p.add_argument("--mode", choices=["object", "scene"], default=None,
+                   help="object (default): the part alone, told from its background by masks, "
+                        "a plate or a uniform border; scene: everything in view is the product "
+                        "(a fixed large part, the camera moved around it)")
+    p.add_argument("--points", type=existing_path,
+                   help="a .ply or a COLMAP model folder whose points seed the Gaussians (a "
+                        "COLMAP capture's own points3D are used without it)")
     p.add_argument("--background", type=existing_path, metavar="PLATE",
                    help="a photo of the empty station from the same camera: the "
                         "part is what differs from it (kept with the model for detection)")
@@ -49,11 +57,16 @@ def progress_bar(p: TrainProgress) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = TrainConfig.preset(args.preset, size=args.size, iterations=args.iterations,
-                                max_gaussians=args.max_gaussians, seed=args.seed)
+                                max_gaussians=args.max_gaussians, seed=args.seed,
+                                mode=args.mode)
     views = load_train_views(args.dataset, config.size)
     plate = read_image(args.background) if args.background else None
     model = build_model(views, config, progress=progress_bar, device=args.device,
-                        calibrate_model=not args.no_calibrate, background=plate)
+                        calibrate_model=not args.no_calibrate, background=plate,
+                        points=seed_points(args.dataset, args.points))
+    frame = capture_similarity(args.dataset)
+    if frame is not None:
+        model.metadata["capture_frame"] = frame.to_dict()
     model.save(args.out)
     meta = model.metadata
     if args.json:

@@ -65,7 +65,8 @@ class DetectionResult:
     pose_agreement: float = float("nan")  # share of the part's pixels render and query agree on
     reason: str | None = None  # why the label is "uncertain"
     exposure: Exposure | None = None  # the query's exposure relative to the render
-    background: str = "white"  # how the part was isolated (core.io.foreground's rules)
+    background: str = "white"  # how the part was isolated (core.io.foreground's rules, or
+    # "scene" for a whole-scene model)
 
     @property
     def cam_to_world(self) -> Tensor:
@@ -156,6 +157,8 @@ class Detector:
         cam = model.train_views[0].camera
         self.working_size = (cam.width, cam.height)
         self.plate: Tensor | None = None
+        # "object" (the part isolated on white) or "scene" (everything in view is the product)
+        self.mode = (model.metadata.get("config") or {}).get("mode", "object")
         if model.background is not None:
             self.set_background(model.background)
         self.apply_calibration(model.metadata.get("calibration", {}))
@@ -238,11 +241,17 @@ class Detector:
 
     def set_background(self, plate: Tensor | None) -> None:
         """The station's background plate ``[3, H, W]`` (any size of the views' aspect;
-        ``None``: the uniform-border rule)."""
+        ``None``: the uniform-border rule). A scene model has none."""
+        if plate is not None and self.mode == "scene":
+            raise ValueError("a scene model has no background plate: everything in view is "
+                             "the product")
         self.plate = None if plate is None else self.working_image(plate)
 
     def isolate(self, query: Tensor) -> tuple[Tensor, Tensor, str]:
-        """``query`` (working size) as the part on white: (image, alpha ``[h, w]``, rule)."""
+        """``query`` (working size) as the part on white: (image, alpha ``[h, w]``, rule);
+        a scene model takes the image as it is (rule ``"scene"``)."""
+        if self.mode == "scene":
+            return query, torch.ones(query.shape[-2:], device=query.device), "scene"
         iso = isolate(query, self.plate)
         return iso.image, iso.alpha, iso.rule
 

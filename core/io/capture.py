@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from torch import Tensor
 
 from ..geometry.camera import Camera
 from ..geometry.distortion import Distortion, undistort
@@ -124,3 +125,59 @@ def split_views(views: list[View], every: int = HOLDOUT_EVERY
     test = [TestItem(v.image, 0, GOOD, torch.zeros(1, *v.image.shape[1:], dtype=torch.bool),
                      v.name, v.camera) for i, v in enumerate(views) if i % every == 0]
     return train, test
+
+
+TARGET_DISTANCE = 3.0  # cameras of a normalised capture are this far from its centre (median)
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``x_model = scale * (x_capture - centre)``: how a capture's world (COLMAP's or
+    nerfstudio's, any origin and unit) becomes the model's, centred on the point the
+    cameras look at, the cameras at a median distance of ``TARGET_DISTANCE``."""
+
+    scale: float
+    centre: tuple[float, float, float]
+
+    def camera(self, cam: Camera) -> Camera:
+        w2c = cam.world_to_cam.double()
+        R, t = w2c[:3, :3], w2c[:3, 3]
+        c = torch.tensor(self.centre, dtype=torch.float64)
+        out = torch.eye(4, dtype=torch.float64)
+        out[:3, :3] = R
+        out[:3, 3] = self.scale * (R @ c + t)
+        return cam.with_pose(out.to(cam.world_to_cam.dtype))
+
+    def points(self, xyz: np.ndarray) -> np.ndarray:
+        return (self.scale * (np.asarray(xyz, np.float64) - np.asarray(self.centre))
+                ).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {"scale": self.scale, "centre": list(self.centre),
+                "meaning": "x_model = scale * (x_capture - centre); poses are in the model's "
+                           "frame"}
+
+
+def look_at_similarity(world_to_cams: list[Tensor | np.ndarray]) -> Similarity:
+    """The :class:`Similarity` of a capture from its cameras alone: the centre is the point
+    nearest to every optical axis (least squares; the cameras' mean plus their mean viewing
+    direction when the axes are nearly parallel), the scale puts the median camera at
+    ``TARGET_DISTANCE``."""
+    origins, dirs = [], []
+    for m in world_to_cams:
+        m = np.asarray(m, np.float64)
+        R, t = m[:3, :3], m[:3, 3]
+        origins.append(-R.T @ t)
+        dirs.append(R.T @ np.array([0.0, 0.0, 1.0]))
+    o, d = np.array(origins), np.array(dirs)
+    proj = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # [N, 3, 3]
+    A, b = proj.sum(0), np.einsum("nij,nj->i", proj, o)
+    if len(o) >= 2 and np.linalg.cond(A) < 1e4:
+        centre = np.linalg.solve(A, b)
+    else:  # a forward-facing capture: in front of the cameras
+        spread = max(float(np.linalg.norm(o - o.mean(0), axis=1).max()), 1e-3)
+        centre = o.mean(0) + d.mean(0) * 4 * spread
+    dist = float(np.median(np.linalg.norm(o - centre, axis=1)))
+    if not np.isfinite(dist) or dist <= 1e-9:
+        raise DatasetError("the capture's cameras all sit at one point")
+    return Similarity(TARGET_DISTANCE / dist, tuple(float(x) for x in centre))

@@ -38,15 +38,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 
+from ..geometry.camera import GL_TO_CV
 from ..geometry.distortion import Distortion
 from .capture import (
     CaptureFrame,
+    Similarity,
     decode_with_alpha,
     finish_view,
     folder_mask,
     load_capture_view,
+    look_at_similarity,
     split_views,
 )
 from .colmap import is_colmap, read_colmap
@@ -62,7 +66,7 @@ from .images import (
     to_tensor,
 )
 from .neus import is_neus, read_neus
-from .transforms import Frame, frame_camera, frames_by_image, relative_name, resolve
+from .transforms import Frame, frame_camera, frames_by_image, read_transforms, relative_name, resolve
 from .views import GOOD, TestItem, View
 
 NERF_SPLITS = ("train", "val", "test")
@@ -148,22 +152,42 @@ def load_nerf_split(path: PathLike, split: str, size: Size = None) -> list[View]
     return [_read_view(p, fr, angle, size, root) for p, fr in frames]
 
 
+def capture_similarity(path: PathLike) -> Similarity | None:
+    """How a COLMAP or nerfstudio capture's world becomes the model's (centred on what the
+    cameras look at, a median camera distance of 3; from the cameras alone), ``None`` for
+    the other layouts (NeuS is normalised by its ``scale_mat``; the benchmarks already are)."""
+    root = Path(path)
+    layout = detect_layout(root)
+    if layout == "colmap":
+        return look_at_similarity([f.camera.world_to_cam for f in read_colmap(root)])
+    if layout == "capture":
+        _, frames = read_transforms(root / "transforms.json")
+        if not frames:
+            raise DatasetError(f"{root / 'transforms.json'}: no frames")
+        return look_at_similarity([np.linalg.inv(f.matrix @ GL_TO_CV.numpy()) for f in frames])
+    return None
+
+
 def load_capture(path: PathLike, size: Size = None) -> list[View]:
-    """Every view of a real capture (nerfstudio, COLMAP or NeuS), in the capture's order."""
+    """Every view of a real capture (nerfstudio, COLMAP or NeuS), in the capture's order,
+    in the model's frame (:func:`capture_similarity`)."""
     root = Path(path)
     layout = detect_layout(root)
     if layout == "neus":
         return [load_capture_view(f, size) for f in read_neus(root)]
     if layout == "colmap":
-        return [load_capture_view(f, size) for f in read_colmap(root)]
-    if layout == "capture":
+        views = [load_capture_view(f, size) for f in read_colmap(root)]
+    elif layout == "capture":
         tj = root / "transforms.json"
         angle, by_image = frames_by_image(tj)
         if not by_image:
             raise DatasetError(f"{tj}: no frames")
         frames = sorted(by_image.items(), key=lambda kv: kv[1].index)
-        return [_read_view(p, fr, angle, size, root) for p, fr in frames]
-    raise DatasetError(f"{root}: a {layout} dataset, not a capture")
+        views = [_read_view(p, fr, angle, size, root) for p, fr in frames]
+    else:
+        raise DatasetError(f"{root}: a {layout} dataset, not a capture")
+    sim = capture_similarity(root)
+    return [View(v.image, sim.camera(v.camera), v.name) for v in views]
 
 
 def load_train_views(path: PathLike, size: Size = None) -> list[View]:
@@ -239,3 +263,26 @@ def load_test_items(path: PathLike, size: Size = None) -> list[TestItem]:
     if layout in CAPTURE_LAYOUTS:
         return split_views(load_capture(path, size))[1]
     return load_nerf_test(path, size)
+
+
+def seed_points(path: PathLike, points: PathLike | None = None) -> torch.Tensor | None:
+    """A seed point cloud ``[N, 3]`` for the dataset at ``path`` in the model's frame:
+    ``points`` (a ``.ply`` or a COLMAP model folder, in the capture's world) when given,
+    else a COLMAP capture's own ``points3D`` (``None`` when it has none, and for the
+    other layouts)."""
+    from .colmap import read_colmap_points
+    from .points import read_points
+
+    root = Path(path)
+    if points is not None:
+        xyz = read_points(points)
+    elif detect_layout(root) == "colmap":
+        xyz = read_colmap_points(root)[0]
+        if len(xyz) == 0:
+            return None
+    else:
+        return None
+    sim = capture_similarity(root)
+    if sim is not None:
+        xyz = sim.points(xyz)
+    return torch.from_numpy(np.ascontiguousarray(xyz, np.float32))

@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, field, replace
 from ..splat.cloud import DEFAULT_LOW_PASS
 from .densify import DensifyConfig
 
+MODES = ("object", "scene")
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -35,6 +37,14 @@ class TrainConfig:
     holdout_every: int = 10  # every n-th view is held out for PSNR/SSIM and calibration
     eval_every: int = 500
     seed: int = 0
+    # "object": the part alone, isolated on white (silhouettes, a visual-hull start);
+    # "scene": everything in view is the product (no silhouettes; the pose search is
+    # camera relocalisation in it)
+    mode: str = "object"
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
 
     @staticmethod
     def cpu(**overrides) -> TrainConfig:

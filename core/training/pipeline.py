@@ -46,21 +46,31 @@ def build_model(views: list[View], config: TrainConfig | None = None, *,
                 progress: Callable[[TrainProgress], None] | None = None,
                 should_stop: Callable[[], bool] | None = None,
                 device: str | torch.device = "cpu", calibrate_model: bool = True,
-                background: torch.Tensor | None = None) -> ProductModel:
+                background: torch.Tensor | None = None,
+                points: torch.Tensor | None = None) -> ProductModel:
     """Isolate the part in each view (:func:`core.io.foreground.isolate_views`: masks were
     applied at load; else the ``background`` plate ``[3, H, W]`` or a uniform border),
     train the cloud, index the training views for coarse search, and calibrate the
     thresholds on the held-out views (``calibrate_model=False`` skips the last two). The
-    plate is kept with the model: detection isolates every query with it."""
+    plate is kept with the model: detection isolates every query with it. ``points [N, 3]``
+    seed the cloud (:func:`core.training.init.initial_cloud`). A ``scene`` model
+    (``config.mode``) is not isolated: everything in view is the product."""
     config = config or TrainConfig.cpu()
     start = time.perf_counter()
-    views, rules = isolate_views(views, background)
     warnings = []
+    if config.mode == "scene":
+        if background is not None:
+            raise ValueError("a scene model has no background: everything in view is the "
+                             "product (leave out the plate, or train an object model)")
+        rules = {"scene": len(views)}
+    else:
+        views, rules = isolate_views(views, background)
     if rules.get("none"):
         warnings.append(f"{rules['none']} of {len(views)} views show a background that is "
                         f"neither white nor uniform, and no plate was given: the cloud will "
                         f"model it as part of the product (give masks or a background plate)")
-    result = train_cloud(views, config, progress=progress, should_stop=should_stop, device=device)
+    result = train_cloud(views, config, progress=progress, should_stop=should_stop, device=device,
+                         points=points)
     cloud = result.cloud.to("cpu")
     meta = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -109,8 +109,10 @@ def render_quality(cloud: GaussianCloud, views: list[View], background: Tensor) 
 def train_cloud(views: list[View], config: TrainConfig | None = None, *,
                 progress: Callable[[TrainProgress], None] | None = None,
                 should_stop: Callable[[], bool] | None = None,
-                device: str | torch.device = "cpu") -> TrainResult:
-    """Fit a cloud to ``views`` (any resolution; resized to ``config.size``).
+                device: str | torch.device = "cpu",
+                points: Tensor | None = None) -> TrainResult:
+    """Fit a cloud to ``views`` (any resolution; resized to ``config.size``), starting from
+    ``points [N, 3]`` when given (:func:`core.training.init.initial_cloud`).
 
     ``progress`` is called every few iterations and after each evaluation;
     ``should_stop`` is polled every iteration and raises :class:`TrainingCancelled`."""
@@ -125,7 +127,7 @@ def train_cloud(views: list[View], config: TrainConfig | None = None, *,
     background = torch.ones(3, device=device)
     extent = scene_extent([v.camera for v in views])
 
-    cloud = initial_cloud(train_views, config, generator).to(device)
+    cloud = initial_cloud(train_views, config, generator, points).to(device)
     initial_psnr = render_quality(cloud, holdout, background)[0] if holdout else None
     params = {k: nn.Parameter(t.contiguous()) for k, t in cloud.tensors().items()}
 

@@ -40,6 +40,10 @@ class TrainingOptions(BaseModel):
     iterations: Optional[int] = Field(None, ge=1, le=1_000_000)
     max_gaussians: Optional[int] = Field(None, ge=16, le=10_000_000)
     seed: Optional[int] = Field(None, ge=0, le=2**31 - 1)
+    mode: Literal["object", "scene"] = Field(
+        "object", description="`object`: the part alone (masks, a plate or a uniform "
+                              "background tell it from the rest); `scene`: everything in view "
+                              "is the product (a fixed large part, a camera moved around it)")
 
 
 class JobConfig(BaseModel):
@@ -127,6 +131,8 @@ class Model(BaseModel):
     size: Optional[int] = Field(None, description="working resolution (width, pixels)")
     thresholds: Thresholds
     job_id: Optional[str] = None
+    mode: Literal["object", "scene"] = Field("object", description="`object` or `scene` "
+                                             "(whole-scene model)")
     background_plate: Optional[str] = Field(
         None, description="`WxH` of the station's background plate used by every detection "
                           "(`PUT /models/{id}/background`); null without one")
@@ -214,11 +220,11 @@ class Detection(BaseModel):
         None, description="anomaly map, 8-bit grey PNG, base64; grey level g stands for "
                           "g / 255 * anomaly_map_max")
     anomaly_map_max: float = Field(description="anomaly-map value of grey level 255")
-    background: Literal["white", "plate", "border", "none"] = Field(
+    background: Literal["white", "plate", "border", "none", "scene"] = Field(
         "white", description="how the part was told from its background: `white` (already "
                              "on white), `plate` (the model's station plate), `border` (a "
                              "uniform background estimated from the image border), `none` "
-                             "(neither: compared as it is)")
+                             "(neither: compared as it is), `scene` (a whole-scene model)")
     exposure: Optional[Exposure] = Field(
         None, description="the image's exposure relative to the model's render, removed "
                           "before scoring")

@@ -28,6 +28,7 @@ class TrainingRequest:
     iterations: Optional[int] = None
     max_gaussians: Optional[int] = None
     seed: Optional[int] = None
+    mode: str = "object"
 
 
 def train_config(request: TrainingRequest):
@@ -38,7 +39,8 @@ def train_config(request: TrainingRequest):
     try:
         cfg = TrainConfig.preset(request.preset, size=request.size,
                                  iterations=request.iterations,
-                                 max_gaussians=request.max_gaussians, seed=request.seed)
+                                 max_gaussians=request.max_gaussians, seed=request.seed,
+                                 mode=request.mode)
     except (TypeError, ValueError) as exc:
         raise BadInput(f"training settings: {exc}") from exc
     if cfg.init_points > cfg.max_gaussians:  # never start above the cap

@@ -108,6 +108,7 @@ def _run(spec: dict, send, should_stop):
     import torch
 
     from core.io import load_train_views
+    from core.io.layouts import capture_similarity, seed_points
     from core.training import TrainConfig, TrainingCancelled, TrainProgress, build_model
 
     torch.set_num_threads(int(spec.get("threads") or 1))
@@ -115,6 +116,8 @@ def _run(spec: dict, send, should_stop):
 
     send(Stage("loading"))
     views = load_train_views(spec["data_dir"], config.size)
+    points = seed_points(spec["data_dir"])
+    frame = capture_similarity(spec["data_dir"])
     if should_stop():
         return "cancelled", "cancelled before training started", Summary()
 
@@ -138,7 +141,7 @@ def _run(spec: dict, send, should_stop):
 
     try:
         model = build_model(views, config, progress=progress, should_stop=should_stop,
-                            device=spec.get("device", "cpu"))
+                            device=spec.get("device", "cpu"), points=points)
     except TrainingCancelled as exc:
         return "cancelled", str(exc), Summary()
     if should_stop():
@@ -150,6 +153,8 @@ def _run(spec: dict, send, should_stop):
     if os.getppid() != int(spec["parent_pid"]):  # never write a model nobody waits for
         return "failed", "the service that started the job is gone", Summary()
     model.metadata.update(spec["metadata"])
+    if frame is not None:
+        model.metadata["capture_frame"] = frame.to_dict()
     model.save(spec["model_path"])
     t = model.metadata.get("training", {})
     return "succeeded", None, Summary(t.get("gaussians"), t.get("holdout_psnr"))

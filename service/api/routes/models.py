@@ -39,7 +39,7 @@ from ..schemas import (
 
 router = APIRouter(prefix="/models", tags=["models"], responses=responses(401, 403))
 
-OPTION_FIELDS = ("product", "preset", "size", "iterations", "max_gaussians", "seed")
+OPTION_FIELDS = ("product", "preset", "size", "iterations", "max_gaussians", "seed", "mode")
 _option_props = {
     "product": {"type": "string", "pattern": PRODUCT_PATTERN,
                 "description": "product name; default: the archive's folder name, else "
@@ -52,6 +52,9 @@ _option_props = {
     "iterations": {"type": "integer", "minimum": 1, "maximum": 1000000},
     "max_gaussians": {"type": "integer", "minimum": 16, "maximum": 10000000},
     "seed": {"type": "integer", "minimum": 0},
+    "mode": {"type": "string", "enum": ["object", "scene"], "default": "object",
+             "description": "`object` (the part alone) or `scene` (everything in view is "
+                            "the product)"},
 }
 TRAIN_BODY = {
     "required": True,
@@ -99,6 +102,7 @@ def model_view(entry: ModelEntry, registry: ModelRegistry) -> Model:
                  iterations=t.get("iterations"), views=views, size=cfg.get("size"),
                  thresholds=Thresholds(**registry.thresholds(entry)),
                  job_id=meta.get("job_id"),
+                 mode=cfg.get("mode", "object"),
                  background_plate=_plate_size(meta),
                  warnings=[str(w) for w in t.get("warnings") or []])
 

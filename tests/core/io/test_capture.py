@@ -7,7 +7,6 @@ reader. Undistortion is checked by where dots end up."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import cv2
@@ -19,6 +18,7 @@ from core.geometry.camera import GL_TO_CV, Camera
 from core.geometry.distortion import Distortion, distort_pixels, opencv_K, undistort
 from core.io import DatasetError, detect_layout, load_test_items, load_train_views
 from core.io.capture import CaptureFrame, load_capture_view
+from core.io.layouts import capture_similarity
 
 W, H = 30, 40  # portrait
 FX, FY, CX, CY = 41.0, 43.5, 14.2, 21.7
@@ -50,9 +50,10 @@ def _image(i: int) -> np.ndarray:
 
 
 def _quat_wxyz(R: np.ndarray) -> list[float]:
-    w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
-    return [w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
-            (R[1, 0] - R[0, 1]) / (4 * w)]
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return [w, x, y, z]
 
 
 def write_nerfstudio(root: Path, n: int = 3, **extra) -> Path:
@@ -119,7 +120,12 @@ def test_a_world_point_projects_to_the_same_pixel_through_every_reader(tmp_path,
     assert len(train) == 7 and len(test) == 2  # views 0 and 8 held out
     assert [Path(t.name).stem.lstrip("f0") or "0" for t in test] == ["0", "8"]
     x_world = np.array([0.2, -0.3, 0.1])
-    x = np.linalg.solve(SCALE, [*x_world, 1.0])[:3] if layout == "neus" else x_world
+    if layout == "neus":  # NeuS's own normalised world
+        x = np.linalg.solve(SCALE, [*x_world, 1.0])[:3]
+    else:  # re-centred on what the cameras look at, median camera distance 3
+        sim = capture_similarity(root)
+        assert np.linalg.norm(sim.centre) < 0.3 and sim.scale == pytest.approx(0.75, rel=0.05)
+        x = sim.points(x_world[None])[0]
     for i, cam in ((1, train[0].camera), (0, test[0].camera)):
         assert (cam.width, cam.height) == (W, H)
         truth = Camera(FX, FY, CX, CY, W, H, torch.tensor(_w2c(i), dtype=torch.float32))
