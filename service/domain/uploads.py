@@ -261,8 +261,10 @@ def extract_archive(fileobj, filename: str | None, dest: Path, settings: Setting
     root = find_dataset(out)
     if root is None:
         raise BadInput("archive: no dataset folder inside; expected a MAD-Sim class folder "
-                        "(transforms.json + train/good/) or a NeRF-synthetic scene "
-                        "(transforms_train.json + its images)", kind="invalid-archive")
+                        "(transforms.json + train/good/), a NeRF-synthetic scene "
+                        "(transforms_train.json + its images), or a capture (a nerfstudio "
+                        "transforms.json, a COLMAP sparse/0/, a NeuS cameras_sphere.npz)",
+                        kind="invalid-archive")
     hint = root.name if root != out else _stem(filename)
     data = dest / "data"
     os.replace(root, data)
@@ -282,12 +284,16 @@ def _stem(filename: str | None) -> str | None:
 
 
 def find_dataset(top: Path, max_depth: int = 4) -> Path | None:
-    """The shallowest folder under ``top`` in the MAD-Sim or NeRF-synthetic layout."""
+    """The shallowest folder under ``top`` in a dataset layout: MAD-Sim, NeRF-synthetic, or
+    a capture (nerfstudio ``transforms.json``, COLMAP ``sparse/``, NeuS)."""
+    from core.io.colmap import is_colmap
+    from core.io.neus import is_neus
+
     level = [top]
     for _ in range(max_depth + 1):
         for d in level:
-            if ((d / "transforms.json").is_file() and (d / "train" / "good").is_dir()) \
-                    or (d / "transforms_train.json").is_file():
+            if (d / "transforms.json").is_file() or (d / "transforms_train.json").is_file() \
+                    or is_neus(d) or is_colmap(d):
                 return d
         level = sorted(c for d in level for c in d.iterdir()
                        if c.is_dir() and not c.name.startswith("."))

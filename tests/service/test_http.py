@@ -481,3 +481,38 @@ def test_background_plate_is_stored_used_and_removed(tmp_path, trained, synth_cl
         r = c.post(f"/models/{mid}/detect", content=to_png(on_plate),
                    headers={"content-type": "image/png"})
         assert r.json()["background"] == "none"
+
+
+def test_a_neus_capture_in_an_archive_trains_and_detects(tmp_path, synth_class):
+    """A real-capture layout through the service: the class's views as a NeuS scene (K [R|t]
+    projections, masks), zipped; the job trains it and the model inspects a view."""
+    from core.io import load_train_views
+
+    scene = tmp_path / "scan"
+    (scene / "image").mkdir(parents=True)
+    (scene / "mask").mkdir()
+    arrays = {}
+    for i, v in enumerate(load_train_views(synth_class)[:20]):
+        img = (v.image.permute(1, 2, 0).numpy()[:, :, ::-1] * 255 + 0.5).astype(np.uint8)
+        cv2.imwrite(str(scene / "image" / f"{i:06d}.png"), img)
+        mask = ((255 - img.min(axis=2)) > 10).astype(np.uint8) * 255
+        cv2.imwrite(str(scene / "mask" / f"{i:03d}.png"), mask)
+        c = v.camera
+        K = np.array([[c.fx, 0, c.cx - 0.5], [0, c.fy, c.cy - 0.5], [0, 0, 1.0]])
+        P = np.eye(4)
+        P[:3] = K @ c.world_to_cam.double().numpy()[:3]
+        arrays[f"world_mat_{i}"], arrays[f"scale_mat_{i}"] = P, np.eye(4)
+    np.savez(scene / "cameras_sphere.npz", **arrays)
+    with client(tmp_path / "svc") as c:
+        r = c.post("/models", files={"archive": ("scan.zip", zip_bytes(scene), "application/zip")},
+                   data={**TRAIN, "product": "scan"})
+        assert r.status_code == 202, r.text
+        done = wait_job(c, r.json()["id"])
+        assert done["status"] == "succeeded", done
+        model = c.get(f"/models/{done['model_id']}").json()
+        assert model["mode"] == "object" and model["views"] == 20 - 3  # 0, 8, 16 held out
+        r = c.post(f"/models/{done['model_id']}/detect",
+                   content=(scene / "image" / "000008.png").read_bytes(),
+                   headers={"content-type": "image/png"})
+        assert r.status_code == 200, r.text
+        assert r.json()["background"] == "white"

@@ -67,13 +67,16 @@ TRAIN_BODY = {
                        "description": "PNG or JPEG views, each named like its frame's "
                                       "`file_path` in `transforms`"},
             "transforms": {"type": "string", "format": "binary",
-                           "description": "NeRF/MAD transforms JSON (file or text): "
-                                          "`camera_angle_x` and `frames[{file_path, "
-                                          "transform_matrix}]` (camera-to-world, OpenGL "
-                                          "axes)"},
+                           "description": "NeRF/MAD/nerfstudio transforms JSON (file or "
+                                          "text): `camera_angle_x` or `fl_x` (+ `fl_y`, `cx`, "
+                                          "`cy`, `camera_model`, `k1`...), and "
+                                          "`frames[{file_path, transform_matrix}]` "
+                                          "(camera-to-world, OpenGL axes)"},
             "archive": {"type": "string", "format": "binary",
-                        "description": "zip or tar(.gz/.bz2/.xz) of a MAD-Sim class folder "
-                                       "or a NeRF-synthetic scene folder"},
+                        "description": "zip or tar(.gz/.bz2/.xz) of a dataset folder: a "
+                                       "MAD-Sim class, a NeRF-synthetic scene, or a capture "
+                                       "(nerfstudio transforms.json, COLMAP sparse/0, NeuS "
+                                       "cameras_sphere.npz), with masks if it has them"},
             **_option_props,
         }}}},
 }
