@@ -35,7 +35,8 @@ def run(args: argparse.Namespace) -> int:
     det = Detector.load(args.model)
     if args.background:
         det.set_background(read_image(args.background))
-    items = subset(load_test_items(args.dataset, det.working_size), args.limit)
+    items = subset(load_test_items(args.dataset, det.working_size,
+                                   masks=det.mode != "scene"), args.limit)
     keep = None
     threshold = det.effective_thresholds()[0] if det.calibrated else None
     if args.overlays:

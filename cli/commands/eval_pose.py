@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     if layout == "nerf":
         items = load_nerf_test(args.dataset, size, args.split)
     else:  # MAD's test poses, or a capture's held-out views
-        items = load_test_items(args.dataset, size)
+        items = load_test_items(args.dataset, size, masks=det.mode != "scene")
     result = evaluate_pose(det, subset(items, args.limit), None if args.quiet else log)
     result["method"] = args.method
     print(json.dumps(result, indent=None if args.json else 2))

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     config = TrainConfig.preset(args.preset, size=args.size, iterations=args.iterations,
                                 max_gaussians=args.max_gaussians, seed=args.seed,
                                 mode=args.mode)
-    views = load_train_views(args.dataset, config.size)
+    views = load_train_views(args.dataset, config.size, masks=config.mode != "scene")
     plate = read_image(args.background) if args.background else None
     model = build_model(views, config, progress=progress_bar, device=args.device,
                         calibrate_model=not args.no_calibrate, background=plate,

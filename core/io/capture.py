@@ -15,7 +15,7 @@ cameras, the rest train.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -91,16 +91,19 @@ def read_soft_mask(path: Path, image_hw: tuple[int, int]) -> np.ndarray:
     return np.clip(arr.astype(np.float32) / scale, 0.0, 1.0)
 
 
-def load_capture_view(frame: CaptureFrame, size: Size = None) -> View:
+def load_capture_view(frame: CaptureFrame, size: Size = None, masks: bool = True) -> View:
     """The frame's photo as a :class:`View`: undistorted, the part on white where a mask
-    (alpha or mask file) says what the part is, resized to ``size``."""
+    (alpha or mask file) says what the part is (``masks=False``: the whole photo, for a
+    whole-scene model), resized to ``size``."""
     rgb, alpha = decode_with_alpha(frame.image)
-    return finish_view(frame, rgb, alpha, size)
+    return finish_view(frame, rgb, alpha, size, masks)
 
 
 def finish_view(frame: CaptureFrame, rgb: np.ndarray, alpha: np.ndarray | None,
-                size: Size = None) -> View:
+                size: Size = None, masks: bool = True) -> View:
     """:func:`load_capture_view` after decoding: ``rgb [H, W, 3]``, ``alpha [H, W]``."""
+    if not masks:
+        frame, alpha = replace(frame, mask=None), None
     h0, w0 = rgb.shape[:2]
     cam = frame.camera
     if (w0, h0) != (cam.width, cam.height):

@@ -73,7 +73,8 @@ NERF_SPLITS = ("train", "val", "test")
 CAPTURE_LAYOUTS = ("capture", "colmap", "neus")
 
 
-def _read_view(path: Path, fr: Frame, angle: float | None, size: Size, root: Path) -> View:
+def _read_view(path: Path, fr: Frame, angle: float | None, size: Size, root: Path,
+               masks: bool = True) -> View:
     """A frame of a ``transforms*.json``: its photo with the frame's camera, undistorted and
     masked (``mask_path``) like any capture."""
     rgb, alpha = decode_with_alpha(path)
@@ -92,7 +93,7 @@ def _read_view(path: Path, fr: Frame, angle: float | None, size: Size, root: Pat
         mask = folder_mask(root, path)
     distortion = fr.lens.distortion if fr.lens is not None else Distortion()
     frame = CaptureFrame(path, cam, relative_name(path, root), distortion, mask)
-    return finish_view(frame, rgb, alpha, size)
+    return finish_view(frame, rgb, alpha, size, masks)
 
 
 def detect_layout(path: PathLike) -> str:
@@ -168,36 +169,37 @@ def capture_similarity(path: PathLike) -> Similarity | None:
     return None
 
 
-def load_capture(path: PathLike, size: Size = None) -> list[View]:
+def load_capture(path: PathLike, size: Size = None, masks: bool = True) -> list[View]:
     """Every view of a real capture (nerfstudio, COLMAP or NeuS), in the capture's order,
-    in the model's frame (:func:`capture_similarity`)."""
+    in the model's frame (:func:`capture_similarity`); ``masks=False`` leaves the photos
+    whole (a scene model)."""
     root = Path(path)
     layout = detect_layout(root)
     if layout == "neus":
-        return [load_capture_view(f, size) for f in read_neus(root)]
+        return [load_capture_view(f, size, masks) for f in read_neus(root)]
     if layout == "colmap":
-        views = [load_capture_view(f, size) for f in read_colmap(root)]
+        views = [load_capture_view(f, size, masks) for f in read_colmap(root)]
     elif layout == "capture":
         tj = root / "transforms.json"
         angle, by_image = frames_by_image(tj)
         if not by_image:
             raise DatasetError(f"{tj}: no frames")
         frames = sorted(by_image.items(), key=lambda kv: kv[1].index)
-        views = [_read_view(p, fr, angle, size, root) for p, fr in frames]
+        views = [_read_view(p, fr, angle, size, root, masks) for p, fr in frames]
     else:
         raise DatasetError(f"{root}: a {layout} dataset, not a capture")
     sim = capture_similarity(root)
     return [View(v.image, sim.camera(v.camera), v.name) for v in views]
 
 
-def load_train_views(path: PathLike, size: Size = None) -> list[View]:
+def load_train_views(path: PathLike, size: Size = None, masks: bool = True) -> list[View]:
     """Posed defect-free training views of any layout (MAD train/good, NeRF train, a
-    capture's views but every 8th)."""
+    capture's views but every 8th; ``masks=False`` leaves a capture's photos whole)."""
     layout = detect_layout(path)
     if layout == "mad":
         return load_mad_train(path, size)
     if layout in CAPTURE_LAYOUTS:
-        return split_views(load_capture(path, size))[0]
+        return split_views(load_capture(path, size, masks))[0]
     return load_nerf_split(path, "train", size)
 
 
@@ -254,14 +256,14 @@ def load_nerf_test(path: PathLike, size: Size = None, split: str = "test") -> li
                      v.name, v.camera) for v in load_nerf_split(path, split, size)]
 
 
-def load_test_items(path: PathLike, size: Size = None) -> list[TestItem]:
+def load_test_items(path: PathLike, size: Size = None, masks: bool = True) -> list[TestItem]:
     """Test items of any layout (MAD test/, the NeRF test split, a capture's every 8th view
-    as a good view with its camera)."""
+    as a good view with its camera; whole photos with ``masks=False``)."""
     layout = detect_layout(path)
     if layout == "mad":
         return load_mad_test(path, size)
     if layout in CAPTURE_LAYOUTS:
-        return split_views(load_capture(path, size))[1]
+        return split_views(load_capture(path, size, masks))[1]
     return load_nerf_test(path, size)
 
 

@@ -115,7 +115,7 @@ def _run(spec: dict, send, should_stop):
     config = TrainConfig.from_dict(spec["config"])
 
     send(Stage("loading"))
-    views = load_train_views(spec["data_dir"], config.size)
+    views = load_train_views(spec["data_dir"], config.size, masks=config.mode != "scene")
     points = seed_points(spec["data_dir"])
     frame = capture_similarity(spec["data_dir"])
     if should_stop():

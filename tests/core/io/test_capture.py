@@ -142,10 +142,17 @@ def test_resizing_keeps_the_portrait_aspect_and_scales_the_intrinsics(tmp_path):
     assert c.fx == pytest.approx(FX / 2) and c.cy == pytest.approx(CY / 2)
 
 
-def test_neus_masks_put_the_part_on_white(tmp_path):
-    v = load_train_views(write_neus(tmp_path / "n"))[0]
+def test_neus_masks_put_the_part_on_white_unless_the_model_is_a_scene(tmp_path):
+    root = write_neus(tmp_path / "n")
+    for i in range(3):  # a grey station around the part
+        img = _image(i)
+        img[:4] = 90
+        cv2.imwrite(str(root / "image" / f"{i:06d}.png"), img)
+    v = load_train_views(root)[0]
     assert torch.all(v.image[:, :5, :] == 1.0)  # outside the mask
     assert v.image[:, 15, 10:14].min() < 0.5  # the red dot inside it
+    whole = load_train_views(root, masks=False)[0]
+    assert torch.allclose(whole.image[:, :4, :], torch.tensor(90 / 255))
 
 
 def test_nerfstudio_per_frame_intrinsics_override_the_file(tmp_path):
