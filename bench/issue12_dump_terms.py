@@ -21,7 +21,8 @@ rng = np.random.default_rng(0)
 def run(image):
     q = det.working_image(image)
     pose, _ = det.estimate_pose(q)
-    terms, rendered = det.error_terms(q, pose)
+    c = det.compare(q, pose)
+    terms, rendered = c.terms, c.rendered
     return {"terms": terms.half(), "render": rendered.half(), "query": q.half(),
             "agreement": pose_agreement(q, rendered)}
 

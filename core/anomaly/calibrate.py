@@ -138,8 +138,8 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     def run(image: Tensor) -> tuple[Tensor, float]:
         query = detector.working_image(image)
         pose, _ = detector.estimate_pose(query)
-        terms, rendered = detector.error_terms(query, pose)
-        return terms, pose_agreement(query, rendered)
+        c = detector.compare(query, pose)  # as detection does: exposure corrected
+        return c.terms, pose_agreement(c.query, c.rendered)
 
     normals = [v.image for v in views]
     if statistic == "pseudo":

@@ -286,12 +286,6 @@ class Detector:
                             feature_distance=self.feature_distance)
         return Comparison(terms, rendered, alpha, query, exposure)
 
-    def error_terms(self, query: Tensor, pose: PoseResult) -> tuple[Tensor, Tensor]:
-        """Unweighted map terms ``[1, 1 + L, S, S]`` of ``query`` (working size) against the
-        render at ``pose`` (:meth:`compare`), and that render ``[3, h, w]``."""
-        c = self.compare(query, pose)
-        return c.terms, c.rendered
-
     def combine(self, terms: Tensor, weights: list[float] | None = None) -> Tensor:
         """Anomaly map ``[S, S]`` from the terms, with ``weights`` (RGB, then each layer;
         default the calibrated ones, or the paper's 1s when uncalibrated)."""

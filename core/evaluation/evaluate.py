@@ -71,8 +71,8 @@ def evaluate_pose(detector, items: list[TestItem],
             hr, ht = pose_errors(torch.linalg.inv(w2c.double()), truth)
             hits.append(hr < COARSE_HIT_ROTATION_RAD and ht < COARSE_HIT_TRANSLATION * dist)
         hit_any.append(any(hits)), hit_top.append(bool(hits and hits[0]))
-        _, rendered = detector.error_terms(query, pose)
-        agree.append(pose_agreement(query, rendered)), resid.append(pose.loss)
+        c = detector.compare(query, pose)
+        agree.append(pose_agreement(c.query, c.rendered)), resid.append(pose.loss)
         if log:
             log(f"{k + 1}/{len(items)} {it.name}: rot {r:.4f} rad, trans {t:.4f} "
                 f"(coarse {cr:.3f} / {ct:.3f}, right basin among starts: {any(hits)}), "
