@@ -137,8 +137,7 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
 
     def run(image: Tensor) -> tuple[Tensor, float]:
         query = detector.working_image(image)
-        pose, _ = detector.estimate_pose(query)
-        c = detector.compare(query, pose)  # as detection does: exposure corrected
+        _, c, _ = detector.locate(query)  # as detection does: exposure corrected
         return c.terms, pose_agreement(c.query, c.rendered)
 
     normals = [v.image for v in views]

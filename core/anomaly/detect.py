@@ -44,6 +44,9 @@ class DetectConfig:
     # one its thresholds were derived with, and a calibrated detector uses that one
     feature_distance: str = "cosine"
     min_side: int = 16  # smaller query images are rejected
+    # an exposure drift (core.anomaly.exposure.Exposure.drift) above this: the pose is refined
+    # again on the corrected query (a darker part pulls the photometric fit off the pose)
+    rerefine_drift: float = 0.04
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
     def __post_init__(self) -> None:
@@ -255,6 +258,27 @@ class Detector:
         iso = isolate(query, self.plate)
         return iso.image, iso.alpha, iso.rule
 
+    def locate(self, query: Tensor, query_alpha: Tensor | None = None
+               ) -> tuple[PoseResult, Comparison, dict[str, float]]:
+        """Pose of ``query`` (working size, the part on white) and its comparison with the
+        render there; when the query's exposure drifted (``rerefine_drift``), the pose is
+        refined once more on the exposure-corrected query, from the pose found."""
+        pose, timings = self.estimate_pose(query)
+        t0 = time.perf_counter()
+        c = self.compare(query, pose, query_alpha)
+        if c.exposure.drift > self.config.rerefine_drift:
+            t1 = time.perf_counter()
+            start = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
+            again = refine(self.cloud, [start], c.query, self.config.refine, self.background)
+            again.diagnostics = pose.diagnostics
+            again.renders += pose.renders
+            pose = again
+            timings["rerefine"] = time.perf_counter() - t1
+            t0 = time.perf_counter()
+            c = self.compare(query, pose, query_alpha)
+        timings["score"] = time.perf_counter() - t0
+        return pose, c, timings
+
     def estimate_pose(self, query: Tensor) -> tuple[PoseResult, dict[str, float]]:
         """Pose of ``query`` at the working size: coarse search, then refinement."""
         t0 = time.perf_counter()
@@ -299,10 +323,9 @@ class Detector:
         h, w = image.shape[-2:]
         query, query_alpha, rule = self.isolate(self.working_image(image))
         timings = {"isolate": time.perf_counter() - t0}
-        pose, pose_timings = self.estimate_pose(query)
+        pose, c, pose_timings = self.locate(query, query_alpha)
         timings.update(pose_timings)
         t1 = time.perf_counter()
-        c = self.compare(query, pose, query_alpha)
         amap, rendered = self.combine(c.terms), c.rendered
         if rule in ("plate", "border"):  # the background never scores
             amap = amap * silhouette_region(c.alpha, amap.shape[-1])
@@ -323,7 +346,7 @@ class Detector:
         else:  # an uncalibrated model still reports raw scores
             label, norm = "uncalibrated", float("nan")
             mask = torch.zeros_like(full_map, dtype=torch.bool)
-        timings["score"] = time.perf_counter() - t1
+        timings["score"] += time.perf_counter() - t1
         timings["decode"] = decode_seconds
         timings["total"] = time.perf_counter() - t0 + decode_seconds
         return DetectionResult(score, norm, label, full_map, mask, pose, timings, rendered,

@@ -33,9 +33,13 @@ class Exposure:
         return Exposure(torch.ones(3, device=device), torch.zeros(3, device=device), 0)
 
     @property
+    def drift(self) -> float:
+        """The largest ``|gain - 1|`` or ``|offset|`` over the channels."""
+        return float(max((self.gain - 1).abs().max(), self.offset.abs().max()))
+
+    @property
     def significant(self) -> bool:
-        return bool(((self.gain - 1).abs() > SIGNIFICANT).any()
-                    or (self.offset.abs() > SIGNIFICANT).any())
+        return self.drift > SIGNIFICANT
 
     def to_dict(self) -> dict:
         return {"gain": [round(float(g), 4) for g in self.gain],
@@ -69,8 +73,12 @@ def fit_exposure(query: Tensor, rendered: Tensor, region: Tensor) -> Exposure:
 
 
 def correct(query: Tensor, exposure: Exposure, part: Tensor) -> Tensor:
-    """``query [3, H, W]`` with its part pixels (``part [H, W]`` float in [0, 1]) mapped onto
-    the render's exposure, ``(query - offset) / gain``; the background stays as it is."""
+    """``query [3, H, W]`` (the part composited on white with the alpha ``part [H, W]``)
+    with the part's colour mapped onto the render's exposure, ``(colour - offset) / gain``,
+    and composited again: an edge pixel's white share stays white."""
     g, o = exposure.gain[:, None, None], exposure.offset[:, None, None]
-    fixed = ((query - o) / g.clamp_min(1e-3)).clamp(0, 1)
-    return query + part[None] * (fixed - query)
+    a = part.clamp(0, 1)[None]
+    solid = a > 0.05
+    colour = (query - (1 - a)) / a.clamp_min(0.05)
+    fixed = ((colour - o) / g.clamp_min(1e-3)).clamp(0, 1)
+    return torch.where(solid, a * fixed + (1 - a), query)

@@ -56,9 +56,10 @@ def evaluate_pose(detector, items: list[TestItem],
     hit_any, hit_top, agree, resid = [], [], [], []
     for k, it in enumerate(items):
         t0 = time.perf_counter()
-        query = detector.working_image(it.image)
-        pose, _ = detector.estimate_pose(query)
-        secs.append(time.perf_counter() - t0)
+        query, query_alpha, _ = detector.isolate(detector.working_image(it.image))
+        pose, c, stages = detector.locate(query, query_alpha)
+        # the pose search's own time (coarse, refine, a re-refinement after an exposure drift)
+        secs.append(time.perf_counter() - t0 - stages["score"])
         truth = it.camera.cam_to_world
         r, t = pose_errors(pose.cam_to_world, truth)
         coarse = torch.linalg.inv(pose.diagnostics.coarse_world_to_cam.double())
@@ -71,7 +72,6 @@ def evaluate_pose(detector, items: list[TestItem],
             hr, ht = pose_errors(torch.linalg.inv(w2c.double()), truth)
             hits.append(hr < COARSE_HIT_ROTATION_RAD and ht < COARSE_HIT_TRANSLATION * dist)
         hit_any.append(any(hits)), hit_top.append(bool(hits and hits[0]))
-        c = detector.compare(query, pose)
         agree.append(pose_agreement(c.query, c.rendered)), resid.append(pose.loss)
         if log:
             log(f"{k + 1}/{len(items)} {it.name}: rot {r:.4f} rad, trans {t:.4f} "
