@@ -258,15 +258,17 @@ class Detector:
         iso = isolate(query, self.plate)
         return iso.image, iso.alpha, iso.rule
 
-    def locate(self, query: Tensor, query_alpha: Tensor | None = None
-               ) -> tuple[PoseResult, Comparison, dict[str, float]]:
+    def locate(self, query: Tensor, query_alpha: Tensor | None = None,
+               raw: Tensor | None = None) -> tuple[PoseResult, Comparison, dict[str, float]]:
         """Pose of ``query`` (working size, the part on white) and its comparison with the
-        render there; when the query's exposure drifted (``rerefine_drift``), the pose is
-        refined once more on the exposure-corrected query, from the pose found."""
+        render there (``raw``: see :meth:`compare`). When the query's exposure drifted
+        (``rerefine_drift``) or its background was taken away (``raw`` given: the isolated
+        part may have holes where it looks like the station), the pose is refined once more
+        on the compared query, from the pose found."""
         pose, timings = self.estimate_pose(query)
         t0 = time.perf_counter()
-        c = self.compare(query, pose, query_alpha)
-        if c.exposure.drift > self.config.rerefine_drift:
+        c = self.compare(query, pose, query_alpha, raw)
+        if raw is not None or c.exposure.drift > self.config.rerefine_drift:
             t1 = time.perf_counter()
             start = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
             again = refine(self.cloud, [start], c.query, self.config.refine, self.background)
@@ -275,7 +277,7 @@ class Detector:
             pose = again
             timings["rerefine"] = time.perf_counter() - t1
             t0 = time.perf_counter()
-            c = self.compare(query, pose, query_alpha)
+            c = self.compare(query, pose, query_alpha, raw)
         timings["score"] = time.perf_counter() - t0
         return pose, c, timings
 
@@ -293,14 +295,21 @@ class Detector:
         return pose, {"coarse": t1 - t0, "refine": time.perf_counter() - t1}
 
     @torch.no_grad()
-    def compare(self, query: Tensor, pose: PoseResult,
-                query_alpha: Tensor | None = None) -> Comparison:
+    def compare(self, query: Tensor, pose: PoseResult, query_alpha: Tensor | None = None,
+                raw: Tensor | None = None) -> Comparison:
         """``query`` (working size, the part on white; its part pixels ``query_alpha
         [h, w]``, default: not white) against the render at ``pose``, after correcting the
-        query's exposure onto the render's."""
+        query's exposure onto the render's. ``raw`` (the photo before its background was
+        taken away) is what the query shows inside the render's silhouette: a part's pixel
+        that happens to look like the station is still the part there, and where material
+        is missing the station shows through and scores."""
         cam = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
         out = render(self.cloud, cam.to(self.device), self.background)
         rendered, alpha = out.image.clamp(0, 1), out.alpha[0]
+        if raw is not None:
+            query = alpha[None] * raw + (1 - alpha[None]) * query
+            if query_alpha is not None:
+                query_alpha = torch.maximum(query_alpha, alpha)
         exposure = fit_exposure(query, rendered, part_pixels(query, rendered, alpha))
         if exposure.significant:
             part = (query_alpha if query_alpha is not None
@@ -321,9 +330,11 @@ class Detector:
         """One image ``[3, H, W]`` in [0, 1], any size of the views' aspect."""
         t0 = time.perf_counter()
         h, w = image.shape[-2:]
-        query, query_alpha, rule = self.isolate(self.working_image(image))
+        work = self.working_image(image)
+        query, query_alpha, rule = self.isolate(work)
         timings = {"isolate": time.perf_counter() - t0}
-        pose, c, pose_timings = self.locate(query, query_alpha)
+        raw = work if rule in ("plate", "border") else None
+        pose, c, pose_timings = self.locate(query, query_alpha, raw)
         timings.update(pose_timings)
         t1 = time.perf_counter()
         amap, rendered = self.combine(c.terms), c.rendered

@@ -60,6 +60,26 @@ def _soft(d: Tensor, low: float, high: float) -> Tensor:
     return a * near
 
 
+def unmix_edges(image: Tensor, background: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
+    """The part on white without a fringe of the background: an edge pixel mixes the
+    part's colour ``p`` (estimated from the solid part pixels within 2 px) and the
+    background ``b`` (``[3, H, W]``, or ``[3, 1, 1]`` uniform): its share of the part is the
+    projection ``a = (q - b).(p - b) / |p - b|^2``, and its background share is replaced by
+    white. Returns (image ``[3, H, W]``, alpha ``[H, W]``); pixels without a solid neighbour
+    keep ``alpha``."""
+    solid = -F.max_pool2d(-(alpha > 0.99).float()[None, None], 3, 1, 1)[0, 0]  # eroded
+    w = F.avg_pool2d(solid[None, None], 5, 1, 2)[0, 0]
+    part = F.avg_pool2d((image * solid)[None], 5, 1, 2)[0] / w.clamp_min(1e-6)
+    b = background.expand_as(image)
+    diff = part - b
+    a = ((image - b) * diff).sum(0) / (diff * diff).sum(0).clamp_min(1e-4)
+    edge = (w > 0.05) & (solid < 0.5) & ((diff * diff).sum(0) > 0.01)
+    a = torch.where(edge, a.clamp(0, 1), alpha)
+    a = torch.where(alpha <= 0, alpha, a)  # never bring back what the rule took away
+    out = image + (1 - a)[None] * (1 - b)  # the background's share -> white
+    return torch.where(edge[None], out.clamp(0, 1), image * a + (1 - a)), a
+
+
 def fit_affine(src: Tensor, dst: Tensor) -> tuple[Tensor, Tensor]:
     """Per-channel least-squares ``dst ~ gain * src + offset`` over pixels ``[3, N]``;
     ``(gain [3], offset [3])``. A channel without contrast gets gain 1."""
@@ -86,15 +106,16 @@ def isolate(image: Tensor, plate: Tensor | None = None) -> Isolated:
                              f"{tuple(image.shape)}")
         gain, offset = fit_affine(plate[:, ring], border)
         expected = (gain[:, None, None] * plate + offset[:, None, None]).clamp(0, 1)
-        d = gaussian_blur2d((image - expected).abs()[None], (5, 5), (1.0, 1.0))[0].amax(0)
-        alpha, rule = _soft(d, PLATE_LOW, PLATE_HIGH), "plate"
+        d = gaussian_blur2d((image - expected).abs()[None], (3, 3), (0.5, 0.5))[0].amax(0)
+        alpha, rule, bg = _soft(d, PLATE_LOW, PLATE_HIGH), "plate", expected
     elif float(spread) < UNIFORM:
         d = ((image - colour[:, None, None]) / colour.clamp_min(0.05)[:, None, None]
              ).abs().amax(0)
-        alpha, rule = _soft(d, BORDER_LOW, BORDER_HIGH), "border"
+        alpha, rule, bg = _soft(d, BORDER_LOW, BORDER_HIGH), "border", colour[:, None, None]
     else:
         return Isolated(image, torch.ones(h, w, device=image.device), "none")
-    return Isolated(image * alpha + (1 - alpha), alpha, rule)
+    out, alpha = unmix_edges(image, bg, alpha)
+    return Isolated(out, alpha, rule)
 
 
 def isolate_views(views: list, plate: Tensor | None = None) -> tuple[list, dict[str, int]]:

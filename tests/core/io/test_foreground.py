@@ -36,8 +36,22 @@ def test_a_uniform_background_is_found_from_the_border_even_when_darker():
         iso = isolate(img)
         assert iso.rule == "border"
         assert (iso.image[:, ~disc] > 0.99).float().mean() > 0.97  # background -> white
-        assert torch.allclose(iso.image[:, disc], img[:, disc])  # the part unchanged
+        inner = -torch.nn.functional.max_pool2d(-disc.float()[None, None], 5, 1, 2)[0, 0] > 0
+        assert torch.allclose(iso.image[:, inner], img[:, inner])  # the part unchanged
+        assert (iso.image[:, disc] - img[:, disc]).abs().mean() < 0.03  # and its edge
         assert (iso.alpha > 0.5).eq(disc).float().mean() > 0.98
+
+
+def test_an_edge_pixel_loses_its_share_of_the_station():
+    plate = torch.full((3, 40, 40), 0.3)
+    plate[2] = 0.7  # a blue station
+    img = plate.clone()
+    img[:, 10:30, 10:30] = torch.tensor([0.8, 0.2, 0.1])[:, None, None]  # a red part
+    img[:, 10:30, 30] = (0.5 * torch.tensor([0.8, 0.2, 0.1]) + 0.5 * plate[:, 0, 0])[:, None]
+    iso = isolate(img, plate)
+    edge = iso.image[:, 20, 30]  # half part, half white: no blue left in it
+    assert torch.allclose(edge, 0.5 * torch.tensor([0.8, 0.2, 0.1]) + 0.5, atol=0.03)
+    assert abs(float(iso.alpha[20, 30]) - 0.5) < 0.05
 
 
 def test_a_textured_background_needs_its_plate():
