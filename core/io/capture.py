@@ -25,7 +25,15 @@ from torch import Tensor
 
 from ..geometry.camera import Camera
 from ..geometry.distortion import Distortion, undistort
-from .images import DatasetError, Size, read_bytes, resize_array, target_size, to_tensor
+from .images import (
+    DatasetError,
+    Size,
+    read_bytes,
+    read_soft_mask,
+    resize_array,
+    target_size,
+    to_tensor,
+)
 from .views import GOOD, TestItem, View
 
 HOLDOUT_EVERY = 8
@@ -73,22 +81,6 @@ def folder_mask(root: Path, image: Path) -> Path | None:
             if cand.is_file():
                 return cand
     return None
-
-
-def read_soft_mask(path: Path, image_hw: tuple[int, int]) -> np.ndarray:
-    """A mask file ``[H, W]`` float32 in [0, 1] (grey levels kept: anti-aliased edges);
-    it must have its image's size."""
-    data = read_bytes(path)
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if arr is None:
-        raise DatasetError(f"{path}: cannot decode mask image")
-    if arr.ndim == 3:
-        arr = arr[:, :, :3].max(axis=2) if arr.shape[2] >= 3 else arr[:, :, 0]
-    if arr.shape[:2] != image_hw:
-        raise DatasetError(f"{path}: mask is {arr.shape[1]}x{arr.shape[0]} but its image is "
-                           f"{image_hw[1]}x{image_hw[0]}")
-    scale = float(np.iinfo(arr.dtype).max) if np.issubdtype(arr.dtype, np.integer) else 1.0
-    return np.clip(arr.astype(np.float32) / scale, 0.0, 1.0)
 
 
 def load_capture_view(frame: CaptureFrame, size: Size = None, masks: bool = True) -> View:

@@ -133,8 +133,9 @@ def read_image(source: PathLike | bytes, size: Size = None) -> Tensor:
     return to_tensor(resize_array(img, w, h))
 
 
-def read_mask(path: Path, image_hw: tuple[int, int], out_wh: tuple[int, int]) -> Tensor:
-    """A 0/255 mask (any channels; non-zero = defect) -> ``[1, H, W]`` bool, nearest resize."""
+def read_soft_mask(path: Path, image_hw: tuple[int, int]) -> np.ndarray:
+    """A mask file ``[H, W]`` float32 in [0, 1] (grey levels kept: anti-aliased edges);
+    it must have its image's size."""
     data = read_bytes(path)
     arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if arr is None:
@@ -144,8 +145,13 @@ def read_mask(path: Path, image_hw: tuple[int, int], out_wh: tuple[int, int]) ->
     if arr.shape[:2] != image_hw:
         raise DatasetError(f"{path}: mask is {arr.shape[1]}x{arr.shape[0]} but its image is "
                            f"{image_hw[1]}x{image_hw[0]}")
-    half = 0.5 * (np.iinfo(arr.dtype).max if np.issubdtype(arr.dtype, np.integer) else 1.0)
-    mask = (arr > half).astype(np.uint8)
+    scale = float(np.iinfo(arr.dtype).max) if np.issubdtype(arr.dtype, np.integer) else 1.0
+    return np.clip(arr.astype(np.float32) / scale, 0.0, 1.0)
+
+
+def read_mask(path: Path, image_hw: tuple[int, int], out_wh: tuple[int, int]) -> Tensor:
+    """A 0/255 mask (any channels; non-zero = defect) -> ``[1, H, W]`` bool, nearest resize."""
+    mask = (read_soft_mask(path, image_hw) > 0.5).astype(np.uint8)
     mask = resize_array(mask, out_wh[0], out_wh[1], nearest=True)
     return torch.from_numpy(mask.astype(bool))[None]
 
