@@ -72,6 +72,9 @@ class TrainConfig:
 
     def with_overrides(self, **overrides) -> TrainConfig:
         overrides = {k: v for k, v in overrides.items() if v is not None}
+        its = overrides.get("iterations")
+        if its is not None and its != self.iterations and "densify" not in overrides:
+            overrides["densify"] = self.densify.scaled(its / self.iterations)
         if "max_gaussians" in overrides:
             overrides["densify"] = replace(self.densify, max_gaussians=overrides["max_gaussians"])
         return replace(self, **overrides)

@@ -11,7 +11,7 @@ surgery that edits the parameters, their param groups and Adam moments together.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor, nn
@@ -36,6 +36,14 @@ class DensifyConfig:
     max_screen_fraction: float = 0.15  # prune after the first reset: radius > 15% of the image
     max_world_fraction: float = 0.1  # ... or larger than this share of the extent
     max_gaussians: int = 1_000_000
+
+    def scaled(self, factor: float) -> DensifyConfig:
+        """The schedule for a run ``factor`` times as long: densification starts, stops and
+        resets opacities at the same shares of the run (a shortened run that kept the long
+        schedule densified up to its last step and saved Gaussians it never fitted)."""
+        return replace(self, start=round(self.start * factor),
+                       stop=max(1, round(self.stop * factor)),
+                       reset_every=max(1, round(self.reset_every * factor)))
 
 
 class DensifyStrategy:

@@ -120,3 +120,22 @@ def test_1000_iterations_train_as_well_as_1100(tiny_class):
                               init_points=2500, holdout_every=20)
         psnr[n] = train_cloud(views, cfg).holdout_psnr
     assert psnr[1000] > psnr[1100] - 1.5, psnr
+
+
+def test_a_shortened_run_keeps_the_schedule_in_proportion():
+    """``--iterations 1100`` on the cpu preset once kept densifying up to the last step (the
+    preset stops at 2200 of 3000) and saved Gaussians it never fitted: 28.1 dB held out on a
+    64 px class against 33.0 dB with the schedule scaled (docs/RESULTS.md)."""
+    from core.training import TrainConfig
+
+    base = TrainConfig.cpu()
+    for n in (1100, 6000):
+        cfg = TrainConfig.cpu(iterations=n)
+        f = n / base.iterations
+        assert cfg.densify.stop == round(base.densify.stop * f) < n
+        assert cfg.densify.start == round(base.densify.start * f)
+        assert cfg.densify.reset_every == round(base.densify.reset_every * f)
+        assert cfg.densify.every == base.densify.every
+    assert TrainConfig.cpu(iterations=base.iterations).densify == base.densify
+    explicit = TrainConfig.cpu().with_overrides(iterations=500, densify=base.densify)
+    assert explicit.densify == base.densify  # a schedule given with the length is kept
