@@ -1,7 +1,14 @@
-# ruff: noqa: B023, E501, E701, E702, E741  (a one-off measurement script of a closing note)
-"""eval-pose of one model under coarse-search variants, interleaved per query set."""
+# ruff: noqa: E501  (a measurement script of a closing note)
+"""eval-pose of one model under coarse-search / refinement variants, one after another on the
+same queries. A variant is ``name:key=value,...`` with keys ``k`` (retrieval candidates
+confirmed, CoarseConfig.top_k), ``h`` (hypotheses), ``fin`` (RefineConfig.finalists),
+``screen`` (RefineConfig.screen_iterations), ``ofl`` (RefineConfig.outlier_from_level).
+
+    python bench/issue17_pose_variants.py MODEL CLASS LIMIT [default] [wide:k=16,h=8] [ofl1:ofl=1]
+"""
 import json
 import sys
+from dataclasses import replace
 
 import torch
 
@@ -10,18 +17,20 @@ from core.anomaly.detect import DetectConfig
 from core.evaluation import evaluate_pose
 from core.evaluation.evaluate import subset
 from core.io.layouts import load_test_items
-from core.pose import CoarseConfig
 
 torch.set_num_threads(2)
 model, data, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
-variants = {"default": CoarseConfig()}
-for v in sys.argv[4:]:
-    k, h = (int(x) for x in v.split("x"))
-    variants[v] = CoarseConfig(top_k=k, hypotheses=h)
-out = {}
-for name, cc in variants.items():
-    det = Detector.load(model, config=DetectConfig(coarse=cc))
+base = DetectConfig()
+coarse_keys = {"k": "top_k", "h": "hypotheses"}
+refine_keys = {"fin": "finalists", "screen": "screen_iterations", "ofl": "outlier_from_level"}
+for spec in sys.argv[4:] or ["default"]:
+    name, _, body = spec.partition(":")
+    kv = dict(p.split("=") for p in body.split(",") if p)
+    coarse = replace(base.coarse, **{coarse_keys[k]: int(v) for k, v in kv.items()
+                                     if k in coarse_keys})
+    refine_cfg = replace(base.refine, **{refine_keys[k]: int(v) for k, v in kv.items()
+                                         if k in refine_keys})
+    det = Detector.load(model, config=replace(base, coarse=coarse, refine=refine_cfg))
     items = subset(load_test_items(data, det.working_size), limit)
     r = evaluate_pose(det, items)
-    out[name] = r
     print(name, json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}), flush=True)
