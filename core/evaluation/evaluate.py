@@ -35,6 +35,7 @@ def subset(items, limit):
 
 COARSE_HIT_ROTATION_RAD = 0.1  # a coarse start "in the right basin" (issue 17)
 COARSE_HIT_TRANSLATION = 0.05  # of the camera's distance to the origin
+MARGIN_NO_RIVAL = 10.0  # the basin margin counted when no start screened into another basin
 
 
 def evaluate_pose(detector, items: list[TestItem],
@@ -45,15 +46,16 @@ def evaluate_pose(detector, items: list[TestItem],
     pose within 0.1 rad and 5 % of the camera distance of the truth: among all the starts
     handed to refinement, and as the first start) and how well a pose confidence tells a
     right pose (success) from a wrong one: the AUROC of the pose agreement
-    (:func:`core.anomaly.detect.pose_agreement` at the refined pose) and of the negated
-    refinement residual."""
+    (:func:`core.anomaly.detect.pose_agreement` at the refined pose), of the negated
+    refinement residual and of the margin to the second-best basin
+    (:attr:`core.pose.PoseDiagnostics.basin_margin`)."""
     from ..anomaly.detect import pose_agreement
 
     items = [it for it in items if it.camera is not None]
     if not items:
         raise ValueError("no test item has a known pose to compare with")
     rot, trans, c_rot, c_trans, secs, renders = [], [], [], [], [], []
-    hit_any, hit_top, agree, resid = [], [], [], []
+    hit_any, hit_top, agree, resid, margin = [], [], [], [], []
     for k, it in enumerate(items):
         t0 = time.perf_counter()
         work = detector.working_image(it.image)
@@ -75,6 +77,8 @@ def evaluate_pose(detector, items: list[TestItem],
             hits.append(hr < COARSE_HIT_ROTATION_RAD and ht < COARSE_HIT_TRANSLATION * dist)
         hit_any.append(any(hits)), hit_top.append(bool(hits and hits[0]))
         agree.append(pose_agreement(c.query, c.rendered)), resid.append(pose.loss)
+        m = pose.diagnostics.basin_margin  # None: no other basin among the starts
+        margin.append(MARGIN_NO_RIVAL if m is None else min(m, MARGIN_NO_RIVAL))
         if log:
             log(f"{k + 1}/{len(items)} {it.name}: rot {r:.4f} rad, trans {t:.4f} "
                 f"(coarse {cr:.3f} / {ct:.3f}, right basin among starts: {any(hits)}), "
@@ -97,6 +101,7 @@ def evaluate_pose(detector, items: list[TestItem],
         "confidence_auroc_agreement": image_auroc(agree, [int(o) for o in ok]) if both else None,
         "confidence_auroc_residual": image_auroc([-x for x in resid], [int(o) for o in ok])
         if both else None,
+        "confidence_auroc_margin": image_auroc(margin, [int(o) for o in ok]) if both else None,
         "seconds_per_query_median": _median(secs),
         "renders_per_query_median": _median(renders),
     }

@@ -11,13 +11,28 @@ from kornia.morphology import dilation, opening
 from torch import Tensor
 
 from ..geometry.camera import Camera
-from ..geometry.se3 import se3_exp
+from ..geometry.se3 import pose_errors, se3_exp
 from ..io.images import resize_image
 from ..splat.cloud import GaussianCloud
 from ..splat.loss import photometric_loss
 from ..splat.raster import RenderOutput, render
 from .config import RefineConfig
 from .results import PoseDiagnostics, PoseResult
+
+BASIN_ROTATION_RAD = 0.1  # screened poses at least this far apart lie in different basins
+
+
+def basin_margin(screened: list[tuple[Tensor, float]], winner: int) -> float | None:
+    """``cost / winner's cost - 1`` for the lowest-cost screened pose ``(world_to_cam [4, 4],
+    cost)`` at least :data:`BASIN_ROTATION_RAD` from the winner's screened pose, or None
+    when there is none (see :attr:`PoseDiagnostics.basin_margin`)."""
+    w2c, cost = screened[winner]
+    ref = torch.linalg.inv(w2c.double())
+    others = [c for k, (m, c) in enumerate(screened) if k != winner
+              and pose_errors(torch.linalg.inv(m.double()), ref)[0] >= BASIN_ROTATION_RAD]
+    if not others:
+        return None
+    return float(min(others) / max(cost, 1e-12) - 1.0)
 
 
 @dataclass
@@ -259,6 +274,7 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
     for c in candidates:
         advance(c, 0, config.screen_iterations if several else levels[0][1])
     screen_costs = [c.cost for c in candidates]
+    screened = [(c.camera.world_to_cam @ c.T, c.cost) for c in candidates]
     candidates.sort(key=lambda c: c.cost)
     next_level = 1
     if several and len(levels) == 1:  # no second level to compare at: finish this one
@@ -279,4 +295,6 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
         loss = photometric_loss(img, query)
     return PoseResult(final, float(loss), renders + 1, converged, hypothesis=best.index,
                       diagnostics=PoseDiagnostics(screen_costs=screen_costs,
-                                                  masked_share=max(masked, default=0.0)))
+                                                  masked_share=max(masked, default=0.0),
+                                                  basin_margin=basin_margin(screened,
+                                                                            best.index)))

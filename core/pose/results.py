@@ -18,6 +18,11 @@ class PoseDiagnostics:
     candidates_world_to_cam: list[Tensor] = field(default_factory=list)  # every coarse start
     screen_costs: list[float] = field(default_factory=list)  # per hypothesis, coarsest level
     masked_share: float = 0.0  # largest share of pixels left out as defect-like blobs
+    # margin to the second-best basin: the lowest screening cost of a start that ended the
+    # screening in another basin (:data:`core.pose.lm.BASIN_ROTATION_RAD` away or more),
+    # over the winner's own, less 1; below 0 another basin screened better; None: every
+    # start screened into the winner's basin (or there was one start)
+    basin_margin: float | None = None
 
 
 @dataclass

@@ -206,6 +206,15 @@ class Detection(BaseModel):
     pose_agreement: Optional[float] = Field(
         None, description="share of the part's pixels where the render at the estimated "
                           "pose agrees with the image (the pose confidence)")
+    pose_residual: Optional[float] = Field(
+        None, description="photometric loss (0.8 L1 + 0.2 (1 - SSIM)) between the image and "
+                          "the render at the estimated pose, at the model's working size")
+    pose_margin: Optional[float] = Field(
+        None, description="margin to the second-best basin of the pose search: the lowest "
+                          "screening cost of a start that settled at least 0.1 rad away, "
+                          "over the chosen start's, less 1 (below 0: another pose screened "
+                          "better; a person may want to check); null when every start "
+                          "settled into the same basin")
     image_threshold: Optional[float] = Field(description="image threshold in force (after "
                                                          "sensitivity)")
     pixel_threshold: Optional[float] = Field(description="pixel threshold in force (after "

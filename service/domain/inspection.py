@@ -34,6 +34,8 @@ class Inspection:
     label: str
     reason: Optional[str]
     pose_agreement: Optional[float]
+    pose_residual: Optional[float]  # photometric loss at the refined pose (working size)
+    pose_margin: Optional[float]  # core.pose.PoseDiagnostics.basin_margin
     image_threshold: Optional[float]
     pixel_threshold: Optional[float]
     width: int
@@ -121,6 +123,8 @@ def inspect(entry: ModelEntry, registry: ModelRegistry, data: bytes, name: str,
         score=float(result.score), normalized_score=json_number(result.normalized_score),
         label=str(result.label), reason=result.reason,
         pose_agreement=json_number(result.pose_agreement),
+        pose_residual=json_number(result.pose.loss),
+        pose_margin=json_number(result.pose.diagnostics.basin_margin),
         image_threshold=json_number(image_threshold),
         pixel_threshold=json_number(pixel_threshold), width=w, height=h,
         cam_to_world=c2w.tolist(),

@@ -401,6 +401,9 @@ def test_detect_flow_and_concurrency(tmp_path, trained, synth_class):
                 assert np.asarray(first["pose"]["cam_to_world"]).shape == (4, 4)
                 assert len(first["pose"]["quaternion_wxyz"]) == 4
                 assert len(first["pose"]["translation"]) == 3
+                assert 0 < first["pose_agreement"] <= 1 and first["pose_residual"] >= 0
+                margin = first["pose_margin"]  # null when every start found one basin
+                assert margin is None or isinstance(margin, float)
                 assert decode_png(first["mask_png"]).shape == (32, 32)
                 assert decode_png(first["anomaly_map_png"]).shape == (32, 32)
                 for stage in ("decode", "coarse", "refine", "score", "total"):

@@ -207,7 +207,8 @@ async def _detect(request: Request, response: Response, entry: ModelEntry, data:
     return Detection(
         model_id=out.model_id, product=out.product, version=out.version, score=out.score,
         normalized_score=out.normalized_score, label=out.label, reason=out.reason,
-        pose_agreement=out.pose_agreement,
+        pose_agreement=out.pose_agreement, pose_residual=out.pose_residual,
+        pose_margin=out.pose_margin,
         image_threshold=out.image_threshold, pixel_threshold=out.pixel_threshold,
         width=out.width, height=out.height,
         pose=Pose(cam_to_world=out.cam_to_world, quaternion_wxyz=out.quaternion_wxyz,

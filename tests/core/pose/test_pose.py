@@ -66,6 +66,25 @@ def test_lm_picks_the_better_hypothesis():
                                                          blur_sigma=(1.0, 0.5),
                                                          jacobians=("flow", "fd")))
     assert res.hypothesis == 1
+    # the other start (90 deg round) screened worse: a positive margin to that basin
+    assert res.diagnostics.basin_margin is not None and res.diagnostics.basin_margin > 0
+    alone = refine(cloud, [good], query, RefineConfig(levels=(16, 32), iterations=(6, 3),
+                                                      blur_sigma=(1.0, 0.5),
+                                                      jacobians=("flow", "fd")))
+    assert alone.diagnostics.basin_margin is None  # no other basin to compare with
+
+
+def test_basin_margin_compares_the_winner_with_other_basins_only():
+    from core.pose.lm import basin_margin
+
+    base = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 32, 32)
+    near = se3_exp(torch.tensor([0.0, 0.0, 0.02, 0.0, 0.0, 0.0])) @ base.world_to_cam
+    turned = Camera.look_at([4, 0, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 32, 32)
+    screened = [(base.world_to_cam, 2.0), (near, 1.0), (turned.world_to_cam, 3.0)]
+    # the near pose (same basin) screened better but does not count; the turned one does
+    assert basin_margin(screened, 0) == pytest.approx(0.5)
+    assert basin_margin(screened, 2) == pytest.approx(1.0 / 3.0 - 1.0)  # another was better
+    assert basin_margin(screened[:2], 0) is None
 
 
 def test_flow_jacobian_agrees_with_finite_differences():
