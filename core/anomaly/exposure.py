@@ -19,7 +19,7 @@ from ..io.foreground import fit_affine
 
 MIN_PIXELS = 64  # fewer shared part pixels: no correction
 MAX_GAIN_CHANGE = 0.5  # |gain - 1| beyond this is not a lighting drift: no correction
-SIGNIFICANT = 0.01  # |gain - 1| or |offset| above this in some channel: worth applying
+SIGNIFICANT = 0.01  # a drift (Exposure.drift) above this is worth correcting
 
 
 @dataclass
@@ -27,15 +27,15 @@ class Exposure:
     gain: Tensor  # [3]
     offset: Tensor  # [3]
     pixels: int  # how many pixels the fit used
+    # the largest change the map makes to a colour the part shows (the render's 5-95 %
+    # range per channel): ``max |(gain - 1) x + offset|``. Not ``|gain - 1|`` and
+    # ``|offset|`` themselves: on a part of one colour they trade off against each other,
+    # a gain of 1.4 with an offset of -0.3 leaving its grey 0.75 where it was
+    drift: float = 0.0
 
     @staticmethod
     def identity(device=None) -> Exposure:
         return Exposure(torch.ones(3, device=device), torch.zeros(3, device=device), 0)
-
-    @property
-    def drift(self) -> float:
-        """The largest ``|gain - 1|`` or ``|offset|`` over the channels."""
-        return float(max((self.gain - 1).abs().max(), self.offset.abs().max()))
 
     @property
     def significant(self) -> bool:
@@ -69,7 +69,10 @@ def fit_exposure(query: Tensor, rendered: Tensor, region: Tensor) -> Exposure:
         keep = new
     if ((gain - 1).abs() > MAX_GAIN_CHANGE).any():
         return Exposure.identity(query.device)
-    return Exposure(gain, offset, int(keep.sum()))
+    shown = rendered[:, keep]
+    ends = torch.stack([shown.quantile(0.05, dim=1), shown.quantile(0.95, dim=1)])  # [2, 3]
+    drift = float(((gain - 1) * ends + offset).abs().max())
+    return Exposure(gain, offset, int(keep.sum()), drift)
 
 
 def correct(query: Tensor, exposure: Exposure, part: Tensor) -> Tensor:

@@ -1,5 +1,6 @@
 """The per-channel exposure fit: global changes removed, a local defect kept."""
 
+import pytest
 import torch
 
 from core.anomaly.exposure import correct, fit_exposure
@@ -26,3 +27,17 @@ def test_no_change_is_not_significant_and_too_few_pixels_fit_nothing():
     few = torch.zeros(20, 20, dtype=torch.bool)
     few[:3, :3] = True
     assert fit_exposure(render * 0.5, render, few).pixels == 0
+
+
+def test_the_drift_is_the_change_of_the_colours_the_part_shows():
+    """On a part of one colour (a little shading), gain and offset are poorly determined
+    and trade off; what matters is how much the colours shown change. A plain part once
+    reported a drift of 0.4 on a good photo and had its pose refined twice."""
+    g = torch.Generator().manual_seed(1)
+    render = 0.7 + 0.05 * torch.rand(3, 30, 30, generator=g)  # one grey, shaded
+    query = 1.4 * render - 0.29  # the same greys, give or take 0.01
+    e = fit_exposure(query, render, torch.ones(30, 30, dtype=torch.bool))
+    assert float((e.gain - 1).abs().max()) > 0.3  # the fit itself wanders
+    assert e.drift < 0.02
+    darker = fit_exposure(0.8 * render, render, torch.ones(30, 30, dtype=torch.bool))
+    assert darker.drift == pytest.approx(0.2 * 0.75, abs=0.01)  # a real 20 % change
