@@ -76,7 +76,8 @@ class TrainConfig:
         if its is not None and its != self.iterations and "densify" not in overrides:
             overrides["densify"] = self.densify.scaled(its / self.iterations)
         if "max_gaussians" in overrides:
-            overrides["densify"] = replace(self.densify, max_gaussians=overrides["max_gaussians"])
+            overrides["densify"] = replace(overrides.get("densify", self.densify),
+                                           max_gaussians=overrides["max_gaussians"])
         return replace(self, **overrides)
 
     def to_dict(self) -> dict:

@@ -137,5 +137,8 @@ def test_a_shortened_run_keeps_the_schedule_in_proportion():
         assert cfg.densify.reset_every == round(base.densify.reset_every * f)
         assert cfg.densify.every == base.densify.every
     assert TrainConfig.cpu(iterations=base.iterations).densify == base.densify
+    capped = TrainConfig.cpu(iterations=1100, max_gaussians=9000)  # as the service asks
+    assert capped.densify.stop == round(base.densify.stop * 1100 / base.iterations)
+    assert capped.densify.max_gaussians == 9000
     explicit = TrainConfig.cpu().with_overrides(iterations=500, densify=base.densify)
     assert explicit.densify == base.densify  # a schedule given with the length is kept
