@@ -33,6 +33,8 @@ from .exposure import Exposure, correct, fit_exposure, part_pixels
 from .features import FeatureExtractor
 from .score import FEATURE_DISTANCES, combine_terms, error_terms, resize_map
 
+STATION_RULES = ("plate", "border")  # isolation rules that took a station background away
+
 
 @dataclass(frozen=True)
 class DetectConfig:
@@ -258,6 +260,19 @@ class Detector:
         iso = isolate(query, self.plate)
         return iso.image, iso.alpha, iso.rule
 
+    def locate_photo(self, work: Tensor
+                     ) -> tuple[PoseResult, Comparison, dict[str, float], str]:
+        """:meth:`isolate` then :meth:`locate` for a photo ``work`` at the working size:
+        (pose, comparison, seconds per stage including ``isolate``, the isolation rule).
+        With a station background taken away, the photo itself is what is compared inside
+        the render's silhouette."""
+        t0 = time.perf_counter()
+        query, query_alpha, rule = self.isolate(work)
+        timings = {"isolate": time.perf_counter() - t0}
+        raw = work if rule in STATION_RULES else None
+        pose, c, stages = self.locate(query, query_alpha, raw)
+        return pose, c, timings | stages, rule
+
     def locate(self, query: Tensor, query_alpha: Tensor | None = None,
                raw: Tensor | None = None) -> tuple[PoseResult, Comparison, dict[str, float]]:
         """Pose of ``query`` (working size, the part on white) and its comparison with the
@@ -330,15 +345,10 @@ class Detector:
         """One image ``[3, H, W]`` in [0, 1], any size of the views' aspect."""
         t0 = time.perf_counter()
         h, w = image.shape[-2:]
-        work = self.working_image(image)
-        query, query_alpha, rule = self.isolate(work)
-        timings = {"isolate": time.perf_counter() - t0}
-        raw = work if rule in ("plate", "border") else None
-        pose, c, pose_timings = self.locate(query, query_alpha, raw)
-        timings.update(pose_timings)
+        pose, c, timings, rule = self.locate_photo(self.working_image(image))
         t1 = time.perf_counter()
         amap, rendered = self.combine(c.terms), c.rendered
-        if rule in ("plate", "border"):  # the background never scores
+        if rule in STATION_RULES:  # the background never scores
             amap = amap * silhouette_region(c.alpha, amap.shape[-1])
         score = float(amap.max())
         agreement = pose_agreement(c.query, rendered)

@@ -58,10 +58,7 @@ def evaluate_pose(detector, items: list[TestItem],
     hit_any, hit_top, agree, resid, margin = [], [], [], [], []
     for k, it in enumerate(items):
         t0 = time.perf_counter()
-        work = detector.working_image(it.image)
-        query, query_alpha, rule = detector.isolate(work)
-        raw = work if rule in ("plate", "border") else None
-        pose, c, stages = detector.locate(query, query_alpha, raw)
+        pose, c, stages, _ = detector.locate_photo(detector.working_image(it.image))
         # the pose search's own time (coarse, refine, a re-refinement after an exposure drift)
         secs.append(time.perf_counter() - t0 - stages["score"])
         truth = it.camera.cam_to_world
