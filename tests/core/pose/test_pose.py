@@ -232,3 +232,55 @@ def test_masking_a_defect_keeps_the_pose():
     assert masked.diagnostics.masked_share > 0.03
     assert err_masked[0] < 2e-3 and err_masked[1] < 1e-2, err_masked
     assert err_plain[1] > 2 * err_masked[1], (err_plain, err_masked)
+
+
+def test_a_wrong_top_retrieval_on_a_near_symmetric_part_keeps_the_right_basin():
+    """A part that looks the same turned half-way round, but for a small red knob: the
+    retrieval ranks the turned twin first (planted: its descriptor matches the query best),
+    and still the right view is among the coarse starts and refinement ends there; the
+    twin, refined alone, ends with a higher residual (a lower confidence) and its basin is
+    the winner's rival in the margin."""
+    from core.io.views import View
+    from core.pose.coarse import CoarseConfig, CoarseSearch
+
+    g = torch.Generator().manual_seed(3)
+    half = torch.randn(700, 3, generator=g) * torch.tensor([0.45, 0.3, 0.35])
+    colours = torch.rand(700, 3, generator=g)
+    twin = half * torch.tensor([-1.0, -1.0, 1.0])  # turned 180 deg about z
+    knob = torch.tensor([0.55, 0.0, 0.25]) + 0.04 * torch.randn(40, 3, generator=g)
+    red = torch.tensor([[0.9, 0.1, 0.1]]).expand(40, 3)
+    cloud = GaussianCloud.from_points(torch.cat([half, twin, knob]),
+                                      torch.cat([colours, colours, red]), 0.05, opacity=0.8)
+
+    def cam(azimuth):
+        eye = [4 * math.cos(azimuth), 4 * math.sin(azimuth), 1.0]
+        return Camera.look_at(eye, [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+
+    azimuths = [2 * math.pi * k / 12 for k in range(12)]
+    with torch.no_grad():
+        views = [View(render(cloud, cam(a)).image, cam(a), str(k)) for k, a in enumerate(azimuths)]
+        truth = cam(azimuths[0] + 0.06)
+        query = render(cloud, truth).image
+    descriptors = torch.eye(12)
+
+    class PlantedRetrieval:  # the query looks most like the twin (view 6), then view 0
+        def global_descriptor(self, images):
+            d = torch.zeros(len(images), 12)
+            d[:, 6], d[:, 0] = 1.0, 0.9
+            return d
+
+    search = CoarseSearch(views, descriptors, PlantedRetrieval(), CoarseConfig(top_k=4))
+    hyps = search.search(query)
+    assert int(torch.argmax(descriptors @ PlantedRetrieval().global_descriptor(query[None])[0])) == 6
+    near = [pose_errors(h.camera.cam_to_world, truth.cam_to_world)[0] < 0.1 for h in hyps]
+    assert any(near), [h.view_index for h in hyps]
+
+    config = RefineConfig(levels=(24, 48), iterations=(8, 6), blur_sigma=(1.0, 0.5),
+                          jacobians=("flow", "fd"))
+    res = refine(cloud, [h.camera for h in hyps], query, config)
+    rot, trans = pose_errors(res.cam_to_world, truth.cam_to_world)
+    assert rot < 0.01 and trans < 0.04, (rot, trans, hyps[res.hypothesis].view_index)
+    assert res.diagnostics.basin_margin is not None and res.diagnostics.basin_margin > 0
+    turned = refine(cloud, [views[6].camera], query, config)
+    assert pose_errors(turned.cam_to_world, truth.cam_to_world)[0] > 2.5  # the twin's basin
+    assert turned.loss > res.loss
