@@ -10,6 +10,7 @@ from pathlib import Path
 
 from core.anomaly import Detector, calibrate
 from core.anomaly.calibrate import recall_summary
+from core.anomaly.detect import NORMAL_ERROR
 from core.evaluation.report import calibration_report
 from core.io.images import png_bytes
 
@@ -30,6 +31,7 @@ def run(args: argparse.Namespace) -> int:
     det = Detector.load(args.model)
     views = det.model.holdout_views or det.model.train_views
     cal = calibrate(det, views, statistic=args.statistic, margin=args.margin)
+    det.model.save_extra(args.model, NORMAL_ERROR)  # the field the thresholds go with
     det.model.save_metadata(args.model)
     if "pseudo_defects" in cal:
         (Path(args.model) / "calibration.png").write_bytes(png_bytes(calibration_report(cal)))

@@ -13,6 +13,10 @@ From them:
 
 * term weights: each term of the anomaly map (RGB, each feature layer) divided by its mean
   over the normals, so that every term counts about equally;
+* the normal-error field (:mod:`core.anomaly.normal_error`): the normals' maps splatted
+  back onto the cloud; every map (normals, pseudo-defects, and later every detection) is
+  divided by it at its pose plus a level. A calibration image is divided by the field of
+  the *other* views (leave one view out), so that its own error does not hide itself;
 * thresholds, by ``statistic``: ``"pseudo"`` (the default): the highest F1 between normals
   (with shifted copies) and pseudo-defects with at most 5% false alarms on the normals
   (:func:`f1_threshold`), and the highest pixel-level F1 against the pseudo-defect masks;
@@ -30,7 +34,8 @@ From them:
 * ``score_spread``: the robust spread of the normal scores (1.4826 MAD), for the
   normalised score.
 
-All is stored in the model's metadata (``calibration``), with the scores it came from.
+All is stored in the model's metadata (``calibration``), with the scores it came from; the
+field's values per Gaussian in its extras (``normal_error``).
 """
 
 from __future__ import annotations
@@ -41,8 +46,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..geometry.camera import Camera
 from ..io.views import View
-from .detect import pose_agreement
+from .detect import NORMAL_ERROR, pose_agreement
+from .normal_error import NormalErrorField, field_values, splat_back
 from .pseudo import KINDS, pseudo_defect
 from .score import resize_map
 
@@ -123,10 +130,13 @@ def _pixel_f1_threshold(maps: list[Tensor], masks: list[Tensor], normals: list[T
 
 def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts: int = 1,
               seed: int = 0, margin: float = 0.1, pixel_quantile: float = 0.999,
-              z: float = 6.0, progress: Callable[[str], None] | None = None) -> dict:
+              z: float = 6.0, normal_error: bool = True,
+              progress: Callable[[str], None] | None = None) -> dict:
     """Run ``detector`` (a :class:`core.anomaly.Detector`) on calibration images made from
     ``views`` (held-out, defect-free, with their cameras) and derive its term weights,
-    thresholds and expected recall; returns the ``calibration`` metadata (also applied)."""
+    thresholds and expected recall; returns the ``calibration`` metadata (also applied).
+    With ``normal_error`` the maps are divided by the normal-error field
+    (:mod:`core.anomaly.normal_error`), stored in the model's extras."""
     if not views:
         raise ValueError("calibration needs at least one defect-free view")
     if statistic not in STATISTICS:
@@ -135,30 +145,41 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     detector.apply_calibration({})  # start uncalibrated: the config's feature distance
     size = detector.working_size
 
-    def run(image: Tensor) -> tuple[Tensor, float]:
+    def run(image: Tensor) -> tuple[Tensor, float, Camera]:
         query = detector.working_image(image)
-        _, c, _ = detector.locate(query)  # as detection does: exposure corrected
-        return c.terms, pose_agreement(c.query, c.rendered)
+        pose, c, _ = detector.locate(query)  # as detection does: exposure corrected
+        return c.terms, pose_agreement(c.query, c.rendered), detector.pose_camera(pose)
 
-    normals = [v.image for v in views]
+    normals, normal_view = [v.image for v in views], list(range(len(views)))
     if statistic == "pseudo":
-        for v in views:
+        for k, v in enumerate(views):
             for _ in range(shifts):
                 dx, dy = (int(x) for x in rng.integers(-4, 5, 2))
                 normals.append(shifted(v.image, dx, dy))
-    n_terms, n_agree = [], []
+                normal_view.append(k)
+    n_terms, n_agree, n_cams = [], [], []
     for k, img in enumerate(normals):
-        t, a = run(img)
-        n_terms.append(t), n_agree.append(a)
+        t, a, cam = run(img)
+        n_terms.append(t), n_agree.append(a), n_cams.append(cam)
         if progress:
             progress(f"calibration: normal {k + 1}/{len(normals)}")
     weights = (1.0 / torch.cat(n_terms).mean(dim=(0, 2, 3)).clamp_min(1e-12)).tolist()
     n_maps = [detector.combine(t, weights) for t in n_terms]
+    field_of_others = None
+    if normal_error:
+        field_of_others, field, level = _normal_error_fields(detector, n_maps, n_cams,
+                                                             normal_view, len(views))
+        n_maps = [field_of_others(v).normalise(m, cam)
+                  for m, cam, v in zip(n_maps, n_cams, normal_view)]
     n_scores = [float(m.max()) for m in n_maps]
     cal = {"sensitivity": 0.5, "term_weights": weights,
            "feature_distance": detector.feature_distance, "views": len(views),
            "normals": len(normals), "scores": n_scores, "score_min": min(n_scores),
            "score_max": max(n_scores), "pose_agreement_normal": n_agree}
+    detector.model.extras.pop(NORMAL_ERROR, None)
+    if normal_error:
+        cal["normal_error_level"] = level
+        detector.model.extras[NORMAL_ERROR] = field.cpu()
 
     med_a = float(np.median(n_agree))
     sigma_a = 1.4826 * float(np.median(np.abs(np.asarray(n_agree) - med_a)))
@@ -168,13 +189,15 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     n_sure = [s for s, ok in zip(n_scores, sure) if ok] or n_scores
     defects = []
     cloud = detector.cloud.to("cpu")
-    for v in views:  # pseudo-defects: expected recall and report, whatever the statistic
+    for vi, v in enumerate(views):  # pseudo-defects: expected recall and report, always
         for kind in KINDS:
             pd = pseudo_defect(cloud, v.camera.scaled(*size), v.image, kind, rng)
             if pd is None:
                 continue
-            t, a = run(pd.image)
+            t, a, cam = run(pd.image)
             amap = detector.combine(t, weights)
+            if field_of_others is not None:  # the view's own normal error left out
+                amap = field_of_others(vi).normalise(amap, cam)
             defects.append({"kind": kind, "area": pd.area, "score": float(amap.max()),
                             "agreement": a, "map": resize_map(amap, size[::-1]).cpu(),
                             "mask": pd.mask.cpu(), "image": pd.image})
@@ -227,6 +250,32 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     cal["score_spread"] = max(spread, 0.05 * abs(cal["image_threshold"]))
     detector.apply_calibration(strip_examples(cal))
     return cal
+
+
+def _normal_error_fields(detector, maps: list[Tensor], cams: list[Camera], view_of: list[int],
+                         n_views: int):
+    """The normal-error field from the normals' raw maps ``[S, S]`` at their estimated
+    cameras: (a function of a view index giving the field of the other views, for that
+    view's own calibration images; the field values of all views ``[N]``; the level, the
+    median peak of the other views' field over the normals)."""
+    cloud = detector.cloud
+    num = torch.zeros(n_views, len(cloud), device=cloud.means.device)
+    den = torch.zeros_like(num)
+    h, w = detector.working_size[::-1]
+    for m, cam, v in zip(maps, cams, view_of):
+        a, b = splat_back(cloud, cam, resize_map(m, (h, w)))
+        num[v] += a
+        den[v] += b
+    prior = float(np.median([float(m.max()) for m in maps]))
+    values = {None: field_values(num.sum(0), den.sum(0), prior)}
+    for v in range(n_views):
+        values[v] = field_values(num.sum(0) - num[v], den.sum(0) - den[v], prior)
+    side = maps[0].shape[-1]
+    level = float(np.median([float(NormalErrorField(cloud, values[v], 1.0).at(cam, side).max())
+                             for cam, v in zip(cams, view_of)]))
+    level = max(level, 1e-3 * prior, 1e-12)
+    fields = {v: NormalErrorField(cloud, val, level) for v, val in values.items()}
+    return fields.__getitem__, values[None], level
 
 
 def strip_examples(cal: dict) -> dict:

@@ -24,6 +24,7 @@ import torch
 from kornia.morphology import opening
 from torch import Tensor
 
+from ..geometry.camera import Camera
 from ..io.foreground import isolate
 from ..io.images import decode_image, resize_image
 from ..io.model_dir import ProductModel
@@ -31,9 +32,11 @@ from ..pose import CoarseConfig, CoarseSearch, PoseResult, RefineConfig, refine
 from ..splat.raster import render
 from .exposure import Exposure, correct, fit_exposure, part_pixels
 from .features import FeatureExtractor
+from .normal_error import NormalErrorField
 from .score import FEATURE_DISTANCES, combine_terms, error_terms, resize_map
 
 STATION_RULES = ("plate", "border")  # isolation rules that took a station background away
+NORMAL_ERROR = "normal_error"  # the model's extras key of the normal-error field (calibration)
 
 
 @dataclass(frozen=True)
@@ -185,6 +188,15 @@ class Detector:
         self.uncertain_below: float | None = cal.get("uncertain_below")
         # weights of the map's terms (RGB, then each feature layer); None: the paper's 1s
         self.term_weights: list[float] | None = cal.get("term_weights")
+        # the normal-error field the maps are divided by (None: calibrated without one)
+        self.normal_error: NormalErrorField | None = None
+        if cal.get("normal_error_level") is not None:
+            value = self.model.extras.get(NORMAL_ERROR)
+            if value is None:
+                raise ValueError("the model was calibrated with a normal-error field, but its "
+                                 f"extras/{NORMAL_ERROR}.pt is missing; calibrate it again")
+            self.normal_error = NormalErrorField(self.cloud, value.to(self.device),
+                                                 float(cal["normal_error_level"]))
 
     @staticmethod
     def load(model_dir: str | Path, device: str = "cpu",
@@ -318,8 +330,7 @@ class Detector:
         taken away) is what the query shows inside the render's silhouette: a part's pixel
         that happens to look like the station is still the part there, and where material
         is missing the station shows through and scores."""
-        cam = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
-        out = render(self.cloud, cam.to(self.device), self.background)
+        out = render(self.cloud, self.pose_camera(pose).to(self.device), self.background)
         rendered, alpha = out.image.clamp(0, 1), out.alpha[0]
         if raw is not None:
             query = alpha[None] * raw + (1 - alpha[None]) * query
@@ -334,6 +345,18 @@ class Detector:
                             feature_distance=self.feature_distance)
         return Comparison(terms, rendered, alpha, query, exposure)
 
+    def pose_camera(self, pose: PoseResult) -> Camera:
+        """The camera of ``pose`` at the working size."""
+        return self.model.train_views[0].camera.with_pose(pose.world_to_cam)
+
+    def anomaly_map(self, c: Comparison, pose: PoseResult) -> Tensor:
+        """The calibrated anomaly map ``[S, S]`` of a comparison at ``pose``: the weighted
+        terms, divided by the normal-error field there when the calibration has one."""
+        amap = self.combine(c.terms)
+        if self.normal_error is not None:
+            amap = self.normal_error.normalise(amap, self.pose_camera(pose).to(self.device))
+        return amap
+
     def combine(self, terms: Tensor, weights: list[float] | None = None) -> Tensor:
         """Anomaly map ``[S, S]`` from the terms, with ``weights`` (RGB, then each layer;
         default the calibrated ones, or the paper's 1s when uncalibrated)."""
@@ -347,7 +370,7 @@ class Detector:
         h, w = image.shape[-2:]
         pose, c, timings, rule = self.locate_photo(self.working_image(image))
         t1 = time.perf_counter()
-        amap, rendered = self.combine(c.terms), c.rendered
+        amap, rendered = self.anomaly_map(c, pose), c.rendered
         if rule in STATION_RULES:  # the background never scores
             amap = amap * silhouette_region(c.alpha, amap.shape[-1])
         score = float(amap.max())

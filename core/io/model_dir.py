@@ -103,6 +103,21 @@ class ProductModel:
         meta["format_version"] = FORMAT_VERSION
         write_json_atomic(Path(directory) / "model.json", meta)
 
+    def save_extra(self, directory: str | Path, key: str) -> None:
+        """Rewrite (or, when the model has none, remove) only ``extras/KEY.pt``, atomically,
+        e.g. after a calibration that changed it; call before :meth:`save_metadata`."""
+        path = Path(directory) / "extras" / f"{key}.pt"
+        if key not in self.extras:
+            path.unlink(missing_ok=True)
+            return
+        path.parent.mkdir(exist_ok=True)
+        tmp = path.with_name(f".{os.getpid()}.tmp.{path.name}")
+        try:
+            torch.save(self.extras[key].detach().cpu(), tmp)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
     @staticmethod
     def save_background(directory: str | Path, plate: Tensor | None) -> None:
         """Store (or with ``None`` remove) the background plate ``[3, H, W]`` of the model

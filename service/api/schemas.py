@@ -194,7 +194,9 @@ class Detection(BaseModel):
     model_id: str
     product: str
     version: int
-    score: float = Field(description="raw image anomaly score")
+    score: float = Field(description="raw image anomaly score: the largest value of the "
+                                     "anomaly map (divided by the model's normal-error "
+                                     "field when its calibration has one)")
     normalized_score: Optional[float] = Field(
         description="a logistic of the raw score around the image threshold (0.5 there, "
                     "strictly increasing, the spread of the normal calibration scores as its "
