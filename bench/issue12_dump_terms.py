@@ -1,5 +1,6 @@
 """Dump per-image map terms of a model on its class: test items, calibration normals and
-pseudo-defects, so that image-score variants can be compared offline."""
+pseudo-defects (with the estimated pose ``w2c``), so that image-score variants can be
+compared offline."""
 import sys
 
 import numpy as np
@@ -20,11 +21,9 @@ rng = np.random.default_rng(0)
 
 def run(image):
     q = det.working_image(image)
-    pose, _ = det.estimate_pose(q)
-    c = det.compare(q, pose)
-    terms, rendered = c.terms, c.rendered
-    return {"terms": terms.half(), "render": rendered.half(), "query": q.half(),
-            "agreement": pose_agreement(q, rendered)}
+    pose, c, _ = det.locate(q)  # as detection does (exposure corrected, refined again)
+    return {"terms": c.terms.half(), "render": c.rendered.half(), "query": c.query.half(),
+            "agreement": pose_agreement(c.query, c.rendered), "w2c": pose.world_to_cam}
 
 rec = {"normals": [], "pseudo": [], "test": []}
 views = det.model.holdout_views
