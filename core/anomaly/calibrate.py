@@ -167,10 +167,8 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     n_maps = [detector.combine(t, weights) for t in n_terms]
     field_of_others = None
     if normal_error:
-        field_of_others, field, level = _normal_error_fields(detector, n_maps, n_cams,
-                                                             normal_view, len(views))
-        n_maps = [field_of_others(v).normalise(m, cam)
-                  for m, cam, v in zip(n_maps, n_cams, normal_view)]
+        field_of_others, field, level, n_maps = _normal_error_fields(
+            detector, n_maps, n_cams, normal_view, len(views))
     n_scores = [float(m.max()) for m in n_maps]
     cal = {"sensitivity": 0.5, "term_weights": weights,
            "feature_distance": detector.feature_distance, "views": len(views),
@@ -257,7 +255,7 @@ def _normal_error_fields(detector, maps: list[Tensor], cams: list[Camera], view_
     """The normal-error field from the normals' raw maps ``[S, S]`` at their estimated
     cameras: (a function of a view index giving the field of the other views, for that
     view's own calibration images; the field values of all views ``[N]``; the level, the
-    median peak of the other views' field over the normals)."""
+    median peak of the other views' field over the normals; the normals' maps divided)."""
     cloud = detector.cloud
     num = torch.zeros(n_views, len(cloud), device=cloud.means.device)
     den = torch.zeros_like(num)
@@ -270,12 +268,14 @@ def _normal_error_fields(detector, maps: list[Tensor], cams: list[Camera], view_
     values = {None: field_values(num.sum(0), den.sum(0), prior)}
     for v in range(n_views):
         values[v] = field_values(num.sum(0) - num[v], den.sum(0) - den[v], prior)
+    fields = {v: NormalErrorField(cloud, val, 1.0) for v, val in values.items()}
     side = maps[0].shape[-1]
-    level = float(np.median([float(NormalErrorField(cloud, values[v], 1.0).at(cam, side).max())
-                             for cam, v in zip(cams, view_of)]))
-    level = max(level, 1e-3 * prior, 1e-12)
-    fields = {v: NormalErrorField(cloud, val, level) for v, val in values.items()}
-    return fields.__getitem__, values[None], level
+    seen = [fields[v].at(cam, side) for cam, v in zip(cams, view_of)]  # the others' field
+    level = max(float(np.median([float(f.max()) for f in seen])), 1e-3 * prior, 1e-12)
+    for f in fields.values():
+        f.level = level
+    return (fields.__getitem__, values[None], level,
+            [m / (f.to(m) + level) for m, f in zip(maps, seen)])
 
 
 def strip_examples(cal: dict) -> dict:

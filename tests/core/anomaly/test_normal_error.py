@@ -62,7 +62,7 @@ def test_a_calibration_image_is_divided_by_the_other_views_field():
     g = torch.Generator().manual_seed(1)
     maps = [torch.rand(56, 56, generator=g) * 5 for _ in cams]
     det = SimpleNamespace(cloud=cloud, working_size=(40, 40))
-    others, values, level = _normal_error_fields(det, maps, cams, [0, 1, 0], 2)
+    others, values, level, divided = _normal_error_fields(det, maps, cams, [0, 1, 0], 2)
 
     def sums(k):
         return splat_back(cloud, cams[k], torch.nn.functional.interpolate(
@@ -76,6 +76,8 @@ def test_a_calibration_image_is_divided_by_the_other_views_field():
     assert torch.allclose(others(1).value, field_values(n0 + n2, d0 + d2, prior), rtol=1e-4,
                           atol=1e-5)
     assert torch.allclose(others(None).value, values) and level > 0
+    for k, v in enumerate([0, 1, 0]):  # each map over the others' field at its camera
+        assert torch.allclose(divided[k], others(v).normalise(maps[k], cams[k]))
 
 
 def test_calibration_stores_the_field_and_detection_uses_it(tiny_model, tmp_path):
