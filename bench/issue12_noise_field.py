@@ -21,35 +21,12 @@ import torch
 
 from core.anomaly import Detector
 from core.anomaly.calibrate import f1_threshold, false_alarm_budget, robust_threshold
-from core.anomaly.score import combine_terms, gaussian_blur, resize_map
+from core.anomaly.normal_error import NormalErrorField, field_values, splat_back
+from core.anomaly.score import combine_terms, resize_map
 from core.evaluation.metrics import image_auroc
-from core.splat.cloud import SH_C0, rgb_to_sh
-from core.splat.raster import render
 
 torch.set_num_threads(2)
 BLUR = 4.0
-
-
-def backproject(cloud, cam, amap):
-    """(sum_p w_i(p) amap(p), sum_p w_i(p)) per Gaussian ``[N]`` for ``amap [h, w]``."""
-    colors = rgb_to_sh(torch.ones_like(cloud.colors)).requires_grad_(True)
-    c = type(cloud)(cloud.means, cloud.log_scales, cloud.quats, cloud.opacity_logits, colors,
-                    low_pass=cloud.low_pass)
-    out = render(c, cam, torch.zeros(3))
-    (g,) = torch.autograd.grad((out.image[0] * amap).sum() + out.image[1].sum(), colors)
-    return g[:, 0] / SH_C0, g[:, 1] / SH_C0
-
-
-@torch.no_grad()
-def field_at(cloud, cam, value):
-    """The field ``value [N]`` rendered at ``cam``, blurred and normalised by the blurred
-    alpha: ``[h, w]`` (0 far from the part)."""
-    c = type(cloud)(cloud.means, cloud.log_scales, cloud.quats, cloud.opacity_logits,
-                    rgb_to_sh(value[:, None].expand(-1, 3).clamp_min(0)), low_pass=cloud.low_pass)
-    out = render(c, cam, torch.zeros(3))
-    num = gaussian_blur(out.image[:1][None], BLUR)[0, 0]
-    den = gaussian_blur(out.alpha[:1][None].float(), BLUR)[0, 0]
-    return num / den.clamp_min(0.05) * (den > 0.02)
 
 
 def nearest(w2c, cams):
@@ -67,9 +44,10 @@ def analyse(model_dir, dump):
     w = (1.0 / torch.cat([n["terms"].float() for n in NS]).mean(dim=(0, 2, 3))).tolist()
     views = [v.camera.world_to_cam for v in det.model.holdout_views]
 
-    def amap(it):  # the detection's map at the working size
-        return resize_map(combine_terms(it["terms"].float(), w[0], w[1:], BLUR)[0], size)
+    def amap(it):  # the detection's map [S, S]
+        return combine_terms(it["terms"].float(), w[0], w[1:], BLUR)[0]
 
+    S = amap(NS[0]).shape[-1]
     for it in NS + P + T:
         it["map"] = amap(it)
         it["cam"] = cam0.with_pose(it["w2c"])
@@ -80,7 +58,7 @@ def analyse(model_dir, dump):
     nv = len(views)
     num = torch.zeros(nv, len(cloud)); den = torch.zeros(nv, len(cloud))
     for n in NS:
-        a, b = backproject(cloud, n["cam"], n["map"])
+        a, b = splat_back(cloud, n["cam"], resize_map(n["map"], size))
         num[n["view"]] += a; den[n["view"]] += b
     tot_n, tot_d = num.sum(0), den.sum(0)
     prior = float(np.median([float(n["map"].max()) for n in NS]))  # where no view saw a Gaussian
@@ -88,13 +66,12 @@ def analyse(model_dir, dump):
     def field(it, loo):
         a, b = tot_n.clone(), tot_d.clone()
         if loo: a -= num[it["view"]]; b -= den[it["view"]]
-        v = (a + 0.5 * prior) / (b + 0.5)  # a Gaussian no normal saw gets ~the prior
-        return field_at(cloud, it["cam"], v)
+        return NormalErrorField(cloud, field_values(a, b, prior), 1.0).at(it["cam"], S)
 
     at_max = []  # where each normal peaks: the field of the other views, and of its own
     for n in NS[::2]:
         i = int(n["map"].argmax())
-        own = field_at(cloud, n["cam"], num[n["view"]] / (den[n["view"]] + 1e-3)).flatten()[i]
+        own = NormalErrorField(cloud, num[n["view"]] / (den[n["view"]] + 1e-3), 1.0).at(n["cam"], S).flatten()[i]
         at_max.append((float(n["map"].max()), float(field(n, True).flatten()[i]), float(own)))
     a = np.median(np.array(at_max), axis=0)
     print(f"  normals' peaks (median): map {a[0]:.1f}, field of the other views there {a[1]:.1f}, of its own view {a[2]:.1f}")
