@@ -12,8 +12,9 @@ field is 0, the map is divided by ``level`` alone.
 
 Chosen on three tuning classes (generator v1 seed 0, classes 00 and 01; v2 seed 5, class 00;
 ``bench/issue12_noise_field.py``): mean image AUROC 0.976 -> 0.980, false alarms at the
-calibrated threshold 7 % -> 3 %, recall 90 -> 92 %; ``level`` at 1x the median peak (0.25x
-and 2x were measured). Figures on classes never tuned on: docs/RESULTS.md.
+calibrated threshold 7 % -> 3 % at about the same F1 and recall; ``level`` at 1x the median
+peak (0.25x, 0.5x and 2x were measured). On five classes never tuned on: F1 0.921 -> 0.936,
+false alarms 10 -> 8 %, recall 89 -> 91 % (docs/RESULTS.md).
 """
 
 from __future__ import annotations
