@@ -12,6 +12,7 @@ from core.anomaly import Detector, calibrate
 from core.anomaly.calibrate import recall_summary
 from core.anomaly.detect import NORMAL_ERROR
 from core.evaluation.report import calibration_report
+from core.io import ProductModel
 from core.io.images import png_bytes
 
 from ..main import existing_path
@@ -28,7 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    det = Detector.load(args.model)
+    model = ProductModel.load(args.model)
+    model.metadata.pop("calibration", None)  # derived anew (a stale field file cannot matter)
+    det = Detector(model)
     views = det.model.holdout_views or det.model.train_views
     cal = calibrate(det, views, statistic=args.statistic, margin=args.margin)
     det.model.save_extra(args.model, NORMAL_ERROR)  # the field the thresholds go with

@@ -134,3 +134,21 @@ def test_bench_store_keeps_the_memory_bound(tiny_model, tiny_class, capsys):
     assert out["products"] == 5 and out["loaded_at_end"] == 2
     assert out["evictions"] >= 3 and out["load_s_median"] > 0
     assert out["detections_per_s_per_core"] > 0 and out["tensor_mb_per_model"] > 0
+
+
+def test_calibrate_writes_the_field_the_thresholds_go_with(tiny_model, tmp_path, capsys):
+    import shutil
+
+    from core.anomaly import Detector
+    from core.anomaly.detect import NORMAL_ERROR
+
+    model = tmp_path / "m"
+    shutil.copytree(tiny_model, model)
+    (model / "extras" / f"{NORMAL_ERROR}.pt").unlink()  # lost: detection refuses the model
+    assert main(["calibrate", str(model)]) == 0
+    assert (model / "extras" / f"{NORMAL_ERROR}.pt").is_file()
+    det = Detector.load(model)
+    assert det.normal_error is not None
+    assert det.normal_error.level == det.model.metadata["calibration"]["normal_error_level"]
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["image_threshold"] == pytest.approx(det.image_threshold)
