@@ -12,7 +12,8 @@ whose pose it does not get:
 From them:
 
 * term weights: each term of the anomaly map (RGB, each feature layer) divided by its mean
-  over the normals, so that every term counts about equally;
+  over the normals, so that every term counts about equally (the normals whose pose was
+  lost, see ``uncertain_below``, set neither the weights nor the field);
 * the normal-error field (:mod:`core.anomaly.normal_error`): the normals' maps splatted
   back onto the cloud; every map (normals, pseudo-defects, and later every detection) is
   divided by it at its pose plus a level. A calibration image is divided by the field of
@@ -163,12 +164,19 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         n_terms.append(t), n_agree.append(a), n_cams.append(cam)
         if progress:
             progress(f"calibration: normal {k + 1}/{len(normals)}")
-    weights = (1.0 / torch.cat(n_terms).mean(dim=(0, 2, 3)).clamp_min(1e-12)).tolist()
+    med_a = float(np.median(n_agree))
+    sigma_a = 1.4826 * float(np.median(np.abs(np.asarray(n_agree) - med_a)))
+    uncertain_below = float(np.clip(med_a - max(UNCERTAIN_Z * sigma_a, 0.1), *UNCERTAIN_RANGE))
+    found = [a >= uncertain_below for a in n_agree]  # the normals whose pose was found
+    sure = found if any(found) else [True] * len(n_agree)
+    # a normal whose pose was lost sets neither the weights nor the field
+    weights = (1.0 / torch.cat([t for t, ok in zip(n_terms, sure) if ok])
+               .mean(dim=(0, 2, 3)).clamp_min(1e-12)).tolist()
     n_maps = [detector.combine(t, weights) for t in n_terms]
     field_of_others = None
     if normal_error:
         field_of_others, field, level, n_maps = _normal_error_fields(
-            detector, n_maps, n_cams, normal_view, len(views))
+            detector, n_maps, n_cams, normal_view, len(views), sure)
     n_scores = [float(m.max()) for m in n_maps]
     cal = {"sensitivity": 0.5, "term_weights": weights,
            "feature_distance": detector.feature_distance, "views": len(views),
@@ -179,12 +187,8 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         cal["normal_error_level"] = level
         detector.model.extras[NORMAL_ERROR] = field.cpu()
 
-    med_a = float(np.median(n_agree))
-    sigma_a = 1.4826 * float(np.median(np.abs(np.asarray(n_agree) - med_a)))
-    uncertain_below = float(np.clip(med_a - max(UNCERTAIN_Z * sigma_a, 0.1), *UNCERTAIN_RANGE))
     cal["uncertain_below"] = uncertain_below
-    sure = [a >= uncertain_below for a in n_agree]  # the normals whose pose was found
-    n_sure = [s for s, ok in zip(n_scores, sure) if ok] or n_scores
+    n_sure = [s for s, ok in zip(n_scores, sure) if ok]
     defects = []
     cloud = detector.cloud.to("cpu")
     for vi, v in enumerate(views):  # pseudo-defects: expected recall and report, always
@@ -239,7 +243,7 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         cal.update(pseudo_defects=[{k: d[k] for k in ("kind", "area", "score", "agreement")}
                                    for d in defects],
                    expected_recall=expected_recall(defects, t),
-                   uncertain_rate=float(np.mean([not ok for ok in sure]
+                   uncertain_rate=float(np.mean([not ok for ok in found]
                                                 + [d["agreement"] < uncertain_below
                                                    for d in defects])))
         cal["examples"] = defects[:6]  # for the report; not stored (see strip_examples)
@@ -251,27 +255,30 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
 
 
 def _normal_error_fields(detector, maps: list[Tensor], cams: list[Camera], view_of: list[int],
-                         n_views: int):
+                         n_views: int, use: list[bool]):
     """The normal-error field from the normals' raw maps ``[S, S]`` at their estimated
-    cameras: (a function of a view index giving the field of the other views, for that
-    view's own calibration images; the field values of all views ``[N]``; the level, the
-    median peak of the other views' field over the normals; the normals' maps divided)."""
+    cameras (those with ``use``, whose pose was found): (a function of a view index giving
+    the field of the other views, for that view's own calibration images; the field values
+    of all views ``[N]``; the level, the median peak of the other views' field over the
+    normals used; all the normals' maps divided)."""
     cloud = detector.cloud
     num = torch.zeros(n_views, len(cloud), device=cloud.means.device)
     den = torch.zeros_like(num)
     h, w = detector.working_size[::-1]
-    for m, cam, v in zip(maps, cams, view_of):
-        a, b = splat_back(cloud, cam, resize_map(m, (h, w)))
-        num[v] += a
-        den[v] += b
-    prior = float(np.median([float(m.max()) for m in maps]))
+    for m, cam, v, ok in zip(maps, cams, view_of, use):
+        if ok:
+            a, b = splat_back(cloud, cam, resize_map(m, (h, w)))
+            num[v] += a
+            den[v] += b
+    prior = float(np.median([float(m.max()) for m, ok in zip(maps, use) if ok]))
     values = {None: field_values(num.sum(0), den.sum(0), prior)}
     for v in range(n_views):
         values[v] = field_values(num.sum(0) - num[v], den.sum(0) - den[v], prior)
     fields = {v: NormalErrorField(cloud, val, 1.0) for v, val in values.items()}
     side = maps[0].shape[-1]
     seen = [fields[v].at(cam, side) for cam, v in zip(cams, view_of)]  # the others' field
-    level = max(float(np.median([float(f.max()) for f in seen])), 1e-3 * prior, 1e-12)
+    level = max(float(np.median([float(f.max()) for f, ok in zip(seen, use) if ok])),
+                1e-3 * prior, 1e-12)
     for f in fields.values():
         f.level = level
     return (fields.__getitem__, values[None], level,

@@ -134,6 +134,25 @@ def test_pseudo_calibration_keeps_its_operating_point(model):
     assert set(recall) <= set(KINDS) and all(0.0 <= r <= 1.0 for r in recall.values())
 
 
+def test_a_held_out_photo_whose_pose_is_lost_sets_neither_weights_nor_field(model):
+    from core.anomaly import calibrate
+    from core.anomaly.detect import NORMAL_ERROR
+    from core.io.views import View
+
+    views = list(model.holdout_views)
+    ref = calibrate(Detector(model), views)
+    ref_field = model.extras[NORMAL_ERROR].clone()
+    noise = torch.rand(views[0].image.shape, generator=torch.Generator().manual_seed(0))
+    lost = View(noise, views[0].camera, "a photo of something else")
+    cal = calibrate(Detector(model), views + [lost])
+    n = len(views)
+    agree = cal["pose_agreement_normal"]
+    assert agree[n] < cal["uncertain_below"] and agree[2 * n + 1] < cal["uncertain_below"]
+    assert cal["term_weights"] == pytest.approx(ref["term_weights"], rel=1e-5)
+    assert torch.allclose(model.extras[NORMAL_ERROR], ref_field, rtol=1e-5)
+    assert cal["normal_error_level"] == pytest.approx(ref["normal_error_level"], rel=1e-5)
+
+
 def test_robust_calibration_is_median_plus_six_sigmas_of_the_views(model):
     from core.anomaly import calibrate
     from core.anomaly.calibrate import robust_threshold
