@@ -24,6 +24,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iterations", type=positive_int)
     p.add_argument("--max-gaussians", type=positive_int)
     p.add_argument("--seed", type=non_negative_int)
+    p.add_argument("--holdout-every", type=non_negative_int, metavar="N",
+                   help="hold out views 0, N, 2N, ... for the held-out PSNR and the "
+                        "calibration (default 10; 0 or 1: none, the training views calibrate). "
+                        "On a capture grid keep N from dividing the views per ring (5 with 15 "
+                        "azimuths takes whole columns out of training)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-calibrate", action="store_true",
                    help="skip the retrieval index and threshold calibration (no detection)")
@@ -58,7 +63,7 @@ def progress_bar(p: TrainProgress) -> None:
 def run(args: argparse.Namespace) -> int:
     config = TrainConfig.preset(args.preset, size=args.size, iterations=args.iterations,
                                 max_gaussians=args.max_gaussians, seed=args.seed,
-                                mode=args.mode)
+                                mode=args.mode, holdout_every=args.holdout_every)
     views = load_train_views(args.dataset, config.size, masks=config.mode != "scene")
     plate = read_image(args.background) if args.background else None
     model = build_model(views, config, progress=progress_bar, device=args.device,

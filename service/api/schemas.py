@@ -40,6 +40,9 @@ class TrainingOptions(BaseModel):
     iterations: Optional[int] = Field(None, ge=1, le=1_000_000)
     max_gaussians: Optional[int] = Field(None, ge=16, le=10_000_000)
     seed: Optional[int] = Field(None, ge=0, le=2**31 - 1)
+    holdout_every: Optional[int] = Field(
+        None, ge=0, le=1000, description="views 0, n, 2n, ... are held out for the held-out "
+                                         "PSNR and the calibration (default 10; 0 or 1: none)")
     mode: Literal["object", "scene"] = Field(
         "object", description="`object`: the part alone (masks, a plate or a uniform "
                               "background tell it from the rest); `scene`: everything in view "

@@ -28,6 +28,7 @@ class TrainingRequest:
     iterations: Optional[int] = None
     max_gaussians: Optional[int] = None
     seed: Optional[int] = None
+    holdout_every: Optional[int] = None
     mode: str = "object"
 
 
@@ -40,7 +41,7 @@ def train_config(request: TrainingRequest):
         cfg = TrainConfig.preset(request.preset, size=request.size,
                                  iterations=request.iterations,
                                  max_gaussians=request.max_gaussians, seed=request.seed,
-                                 mode=request.mode)
+                                 holdout_every=request.holdout_every, mode=request.mode)
     except (TypeError, ValueError) as exc:
         raise BadInput(f"training settings: {exc}") from exc
     if cfg.init_points > cfg.max_gaussians:  # never start above the cap

@@ -36,9 +36,10 @@ def test_train_and_render_commands(tiny_class, tmp_path, capsys):
     out = tmp_path / "model"
     assert main(["train", str(tiny_class), "--out", str(out), "--size", "40",
                  "--iterations", "30", "--json", "--max-gaussians", "3000",
-                 "--no-calibrate"]) == 0
+                 "--holdout-every", "7", "--no-calibrate"]) == 0
     meta = json.loads(capsys.readouterr().out)
     assert meta["training"]["iterations"] == 30 and (out / "cloud.ply").is_file()
+    assert meta["training"]["holdout_views"] == 105 // 7
     assert main(["render", str(out), "--transforms", str(tiny_class / "transforms.json"),
                  "--size", "32", "--out", str(tmp_path / "renders")]) == 0
     assert len(list((tmp_path / "renders").glob("*.png"))) == 105

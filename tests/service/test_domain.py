@@ -80,6 +80,8 @@ def test_intake_refuses_bad_data_before_queueing(tmp_path):
     s = jobs.settings
     with pytest.raises(errors.BadInput):
         train_config(TrainingRequest(preset="nope"))
+    assert train_config(TrainingRequest()).holdout_every == 10
+    assert train_config(TrainingRequest(holdout_every=5)).holdout_every == 5
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as zf:
         zf.writestr("readme.txt", "no dataset here")

@@ -39,7 +39,8 @@ from ..schemas import (
 
 router = APIRouter(prefix="/models", tags=["models"], responses=responses(401, 403))
 
-OPTION_FIELDS = ("product", "preset", "size", "iterations", "max_gaussians", "seed", "mode")
+OPTION_FIELDS = ("product", "preset", "size", "iterations", "max_gaussians", "seed",
+                 "holdout_every", "mode")
 _option_props = {
     "product": {"type": "string", "pattern": PRODUCT_PATTERN,
                 "description": "product name; default: the archive's folder name, else "
@@ -52,6 +53,9 @@ _option_props = {
     "iterations": {"type": "integer", "minimum": 1, "maximum": 1000000},
     "max_gaussians": {"type": "integer", "minimum": 16, "maximum": 10000000},
     "seed": {"type": "integer", "minimum": 0},
+    "holdout_every": {"type": "integer", "minimum": 0, "maximum": 1000, "default": 10,
+                      "description": "views 0, n, 2n, ... are held out for the held-out "
+                                     "PSNR and the calibration (0 or 1: none)"},
     "mode": {"type": "string", "enum": ["object", "scene"], "default": "object",
              "description": "`object` (the part alone) or `scene` (everything in view is "
                             "the product)"},
