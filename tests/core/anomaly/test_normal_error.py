@@ -62,7 +62,8 @@ def test_a_calibration_image_is_divided_by_the_other_views_field():
     g = torch.Generator().manual_seed(1)
     maps = [torch.rand(56, 56, generator=g) * 5 for _ in cams]
     det = SimpleNamespace(cloud=cloud, working_size=(40, 40))
-    others, values, level, divided = _normal_error_fields(det, maps, cams, [0, 1, 0], 2)
+    others, values, level, divided = _normal_error_fields(det, maps, cams, [0, 1, 0], 2,
+                                                          [True, True, True])
 
     def sums(k):
         return splat_back(cloud, cams[k], torch.nn.functional.interpolate(
@@ -78,6 +79,12 @@ def test_a_calibration_image_is_divided_by_the_other_views_field():
     assert torch.allclose(others(None).value, values) and level > 0
     for k, v in enumerate([0, 1, 0]):  # each map over the others' field at its camera
         assert torch.allclose(divided[k], others(v).normalise(maps[k], cams[k]))
+    # a map whose pose was lost adds nothing to the field, but is divided all the same
+    others, _, _, divided = _normal_error_fields(det, maps, cams, [0, 1, 0], 2,
+                                                 [True, True, False])
+    prior = float(torch.stack([maps[0].max(), maps[1].max()]).median())
+    assert torch.allclose(others(1).value, field_values(n0, d0, prior), rtol=1e-4, atol=1e-5)
+    assert len(divided) == 3
 
 
 def test_calibration_stores_the_field_and_detection_uses_it(tiny_model, tmp_path):
