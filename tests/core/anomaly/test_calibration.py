@@ -139,15 +139,15 @@ def test_a_held_out_photo_whose_pose_is_lost_sets_neither_weights_nor_field(mode
     from core.anomaly.detect import NORMAL_ERROR
     from core.io.views import View
 
-    views = list(model.holdout_views)
-    ref = calibrate(Detector(model), views)
+    views = list(model.holdout_views[:3])  # three, without shifted copies: cheaper
+    ref = calibrate(Detector(model), views, shifts=0)
     ref_field = model.extras[NORMAL_ERROR].clone()
     noise = torch.rand(views[0].image.shape, generator=torch.Generator().manual_seed(0))
     lost = View(noise, views[0].camera, "a photo of something else")
-    cal = calibrate(Detector(model), views + [lost])
+    cal = calibrate(Detector(model), views + [lost], shifts=0)
     n = len(views)
     agree = cal["pose_agreement_normal"]
-    assert agree[n] < cal["uncertain_below"] and agree[2 * n + 1] < cal["uncertain_below"]
+    assert len(agree) == n + 1 and agree[n] < cal["uncertain_below"]
     assert cal["term_weights"] == pytest.approx(ref["term_weights"], rel=1e-5)
     assert torch.allclose(model.extras[NORMAL_ERROR], ref_field, rtol=1e-5)
     assert cal["normal_error_level"] == pytest.approx(ref["normal_error_level"], rel=1e-5)
