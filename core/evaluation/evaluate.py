@@ -79,7 +79,8 @@ def evaluate_pose(detector, items: list[TestItem],
         if log:
             log(f"{k + 1}/{len(items)} {it.name}: rot {r:.4f} rad, trans {t:.4f} "
                 f"(coarse {cr:.3f} / {ct:.3f}, right basin among starts: {any(hits)}), "
-                f"agreement {agree[-1]:.3f}, {pose.renders} renders, {secs[-1]:.2f} s")
+                f"agreement {agree[-1]:.3f}, residual {resid[-1]:.5f}, basin margin "
+                f"{margin[-1]:.4g}, {pose.renders} renders, {secs[-1]:.2f} s")
     ok = [r < SUCCESS_ROTATION_RAD and t < SUCCESS_TRANSLATION for r, t in zip(rot, trans)]
     both = 0 < sum(ok) < len(ok)
     return {

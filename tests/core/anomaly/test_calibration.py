@@ -110,11 +110,11 @@ def test_training_calibration_reports_expected_recall_and_uncertain(model):
     assert set(cal["expected_recall"]) <= set(KINDS) and cal["pseudo_defects"]
 
 
-def test_pseudo_calibration_keeps_its_operating_point(model):
-    from core.anomaly import calibrate
+def test_pseudo_calibration_keeps_its_operating_point(tiny_model):
     from core.anomaly.calibrate import robust_threshold
 
-    cal = calibrate(Detector(model), model.holdout_views)  # the default
+    # the default calibration, as training made and stored it
+    cal = ProductModel.load(tiny_model).metadata["calibration"]
     assert cal["statistic"].startswith("pseudo")
     normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"])
                if a >= cal["uncertain_below"]]
@@ -139,7 +139,7 @@ def test_a_held_out_photo_whose_pose_is_lost_sets_neither_weights_nor_field(mode
     from core.anomaly.detect import NORMAL_ERROR
     from core.io.views import View
 
-    views = list(model.holdout_views[:3])  # three, without shifted copies: cheaper
+    views = list(model.holdout_views[:2])  # two, without shifted copies: cheaper
     ref = calibrate(Detector(model), views, shifts=0)
     ref_field = model.extras[NORMAL_ERROR].clone()
     noise = torch.rand(views[0].image.shape, generator=torch.Generator().manual_seed(0))
@@ -157,7 +157,8 @@ def test_robust_calibration_is_median_plus_six_sigmas_of_the_views(model):
     from core.anomaly import calibrate
     from core.anomaly.calibrate import robust_threshold
 
-    cal = calibrate(Detector(model), model.holdout_views, statistic="robust")
+    views = model.holdout_views[:3]  # three: cheaper
+    cal = calibrate(Detector(model), views, statistic="robust")
     assert cal["statistic"].startswith("robust")
-    assert cal["normals"] == cal["views"] == len(model.holdout_views)  # no shifted copies
+    assert cal["normals"] == cal["views"] == len(views)  # no shifted copies
     assert cal["image_threshold"] == robust_threshold(cal["scores"])

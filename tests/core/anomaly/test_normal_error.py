@@ -88,9 +88,8 @@ def test_a_calibration_image_is_divided_by_the_other_views_field():
 
 
 def test_calibration_stores_the_field_and_detection_uses_it(tiny_model, tmp_path):
-    model = ProductModel.load(tiny_model)
-    cal = calibrate(Detector(model), model.holdout_views)
-    assert cal["normal_error_level"] > 0
+    model = ProductModel.load(tiny_model)  # calibrated by training, with the default field
+    assert model.metadata["calibration"]["normal_error_level"] > 0
     assert model.extras[NORMAL_ERROR].shape == (len(model.cloud),)
     model.save(tmp_path / "m")
     det = Detector.load(tmp_path / "m")
@@ -114,6 +113,6 @@ def test_calibration_stores_the_field_and_detection_uses_it(tiny_model, tmp_path
 def test_calibration_without_the_field_keeps_the_raw_map(tiny_model):
     model = ProductModel.load(tiny_model)
     det = Detector(model)
-    cal = calibrate(det, model.holdout_views, normal_error=False)
+    cal = calibrate(det, model.holdout_views[:3], shifts=0, normal_error=False)  # cheaper
     assert "normal_error_level" not in cal and NORMAL_ERROR not in model.extras
     assert det.normal_error is None
