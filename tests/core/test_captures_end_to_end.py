@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from core.anomaly import Detector
+from core.anomaly.detect import NORMAL_ERROR
 from core.evaluation.evaluate import pose_errors
 from core.geometry.distortion import Distortion, distort_pixels
 from core.io import load_test_items, load_train_views
@@ -71,6 +72,8 @@ def test_a_portrait_colmap_capture_with_a_lens_trains_and_finds_its_held_out_pos
     assert tuple(views[0].image.shape) == (3, 40, 30)
     model = build_model(views, tiny_train_config(), points=seed_points(colmap_capture))
     assert model.metadata["training"]["holdout_psnr"] > 20
+    # calibrated on the portrait held-out photos, pseudo-defects and normal-error field too
+    assert model.metadata["calibration"]["pseudo_defects"] and NORMAL_ERROR in model.extras
     det = Detector(model)
     assert det.working_size == (30, 40)
     items = load_test_items(colmap_capture, det.working_size)
