@@ -12,10 +12,12 @@ median + 6 robust sigmas) applied to the test images: F1, false alarms, recall; 
 the normals peak, the field of the other views against the view's own (whether the peaks
 are a property of the part's regions, which the field could carry, or of the view).
 
-    python bench/issue12_noise_field.py MODEL DUMP.pt [MODEL DUMP.pt ...]
+    [EDGE_K=1] python bench/issue12_noise_field.py MODEL DUMP.pt [MODEL DUMP.pt ...]
 """
+import os
 import sys
 
+import kornia
 import numpy as np
 import torch
 
@@ -27,6 +29,11 @@ from core.evaluation.metrics import image_auroc
 
 torch.set_num_threads(2)
 BLUR = 4.0
+# EDGE_K > 0: every map is first divided by 1 + EDGE_K x (the render's Sobel magnitude, max
+# over RGB, blurred as the map is) / EDGE_REF: an error that a sub-pixel misregistration of an
+# edge makes counts less there
+EDGE_K = float(os.environ.get("EDGE_K", "0"))
+EDGE_REF = 0.25
 
 
 def nearest(w2c, cams):
@@ -44,8 +51,14 @@ def analyse(model_dir, dump):
     w = (1.0 / torch.cat([n["terms"].float() for n in NS]).mean(dim=(0, 2, 3))).tolist()
     views = [v.camera.world_to_cam for v in det.model.holdout_views]
 
-    def amap(it):  # the detection's map [S, S]
-        return combine_terms(it["terms"].float(), w[0], w[1:], BLUR)[0]
+    def amap(it):  # the detection's map [S, S] (with EDGE_K: over the render's edges)
+        m = combine_terms(it["terms"].float(), w[0], w[1:], BLUR)[0]
+        if not EDGE_K:
+            return m
+        e = kornia.filters.sobel(it["render"].float()[None]).amax(1, keepdim=True)
+        e = torch.nn.functional.interpolate(e, size=m.shape[-2:], mode="bilinear", align_corners=False)
+        e = kornia.filters.gaussian_blur2d(e, (25, 25), (BLUR, BLUR))[0, 0]
+        return m / (1 + EDGE_K * e / EDGE_REF)
 
     S = amap(NS[0]).shape[-1]
     for it in NS + P + T:
