@@ -1,5 +1,6 @@
-"""``splatpose calibrate MODEL_DIR``: derive the thresholds again from the model's held-out
-defect-free views with the current detector (e.g. after a change of detection settings)."""
+"""``splatpose calibrate MODEL_DIR [--good DIR]``: derive the thresholds again from the
+model's held-out defect-free views with the current detector (e.g. after a change of detection
+settings), and from good photos taken on the line, when there are some."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from core.anomaly.calibrate import recall_summary
 from core.anomaly.detect import NORMAL_ERROR
 from core.evaluation.report import calibration_report
 from core.io import ProductModel
-from core.io.images import png_bytes
+from core.io.images import list_images, png_bytes, read_image
 
 from ..main import existing_path
 
@@ -26,6 +27,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "median + 6 robust sigmas of the held-out scores")
     p.add_argument("--margin", type=float, default=0.1,
                    help="robust: relative margin of the pixel threshold")
+    p.add_argument("--good", type=existing_path, metavar="DIR",
+                   help="a folder of defect-free photos from the line (any pose, the views' "
+                        "aspect): each is scored as detection scores it, and they join the "
+                        "held-out views for the image threshold; with only ~10 held-out "
+                        "views the false-alarm rate is about 1 in 10, and some 40 good "
+                        "photos from the line pin it down")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,7 +40,18 @@ def run(args: argparse.Namespace) -> int:
     model.metadata.pop("calibration", None)  # derived anew (a stale field file cannot matter)
     det = Detector(model)
     views = det.model.holdout_views or det.model.train_views
-    cal = calibrate(det, views, statistic=args.statistic, margin=args.margin)
+    good = None
+    if args.good is not None:
+        files = list_images(Path(args.good))
+        if not files:
+            raise SystemExit(f"error: {args.good}: no images (.png, .jpg) in the folder")
+        good = []
+        for f in files:
+            try:
+                good.append(read_image(f))
+            except ValueError as e:
+                raise SystemExit(f"error: {f}: {e}") from None
+    cal = calibrate(det, views, statistic=args.statistic, margin=args.margin, line_photos=good)
     det.model.save_extra(args.model, NORMAL_ERROR)  # the field the thresholds go with
     det.model.save_metadata(args.model)
     if "pseudo_defects" in cal:
@@ -42,5 +60,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"expected recall: {line}", file=sys.stderr)
     print(json.dumps({k: cal.get(k) for k in ("statistic", "image_threshold", "pixel_threshold",
                                               "uncertain_below", "views", "normals",
-                                              "false_alarm_rate", "expected_recall")}))
+                                              "line_photos", "false_alarm_rate",
+                                              "expected_recall")}))
     return 0

@@ -132,12 +132,18 @@ def _pixel_f1_threshold(maps: list[Tensor], masks: list[Tensor], normals: list[T
 def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts: int = 1,
               seed: int = 0, margin: float = 0.1, pixel_quantile: float = 0.999,
               z: float = 6.0, normal_error: bool = True,
+              line_photos: list[Tensor] | None = None,
               progress: Callable[[str], None] | None = None) -> dict:
     """Run ``detector`` (a :class:`core.anomaly.Detector`) on calibration images made from
     ``views`` (held-out, defect-free, with their cameras) and derive its term weights,
     thresholds and expected recall; returns the ``calibration`` metadata (also applied).
     With ``normal_error`` the maps are divided by the normal-error field
-    (:mod:`core.anomaly.normal_error`), stored in the model's extras."""
+    (:mod:`core.anomaly.normal_error`), stored in the model's extras.
+
+    ``line_photos`` (``[3, H, W]`` each, in [0, 1]): defect-free photos of the part from the
+    line, at unknown poses. Each is scored as detection would score it (its pose estimated,
+    the whole field), and those whose pose is found join the held-out normals for the image
+    threshold. They do not set the weights, the field or the pixel threshold."""
     if not views:
         raise ValueError("calibration needs at least one defect-free view")
     if statistic not in STATISTICS:
@@ -189,6 +195,20 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
 
     cal["uncertain_below"] = uncertain_below
     n_sure = [s for s, ok in zip(n_scores, sure) if ok]
+    line_scores: list[float] = []
+    if line_photos:
+        full_field = field_of_others(None) if field_of_others is not None else None
+        for k, img in enumerate(line_photos):
+            t, a, cam = run(img)
+            if a >= uncertain_below:  # the line would call it uncertain: not a normal's score
+                amap = detector.combine(t, weights)
+                if full_field is not None:
+                    amap = full_field.normalise(amap, cam)
+                line_scores.append(float(amap.max()))
+            if progress:
+                progress(f"calibration: line photo {k + 1}/{len(line_photos)}")
+        cal.update(line_photos=len(line_photos), line_scores=line_scores)
+        n_sure = n_sure + line_scores
     defects = []
     cloud = detector.cloud.to("cpu")
     for vi, v in enumerate(views):  # pseudo-defects: expected recall and report, always
@@ -206,7 +226,7 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
             if progress:
                 progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
     if statistic == "robust" or not defects:
-        image_threshold = robust_threshold(n_scores, z)
+        image_threshold = robust_threshold(n_scores + line_scores, z)
         inliers = [m for m, s in zip(n_maps, n_scores) if s <= image_threshold]
         pixels = torch.cat([m.flatten() for m in inliers])
         if pixels.numel() > 4_000_000:  # torch.quantile's input limit is 16M; subsample
@@ -230,8 +250,11 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         pixel_threshold = _pixel_f1_threshold([d["map"] for d in confident],
                                               [d["mask"] for d in confident], n_small, rng)
         cal.update(image_threshold=image_threshold, pixel_threshold=pixel_threshold,
-                   statistic=f"pseudo: image and pixel thresholds of the highest F1 between "
-                             f"held-out normals (and shifted copies) and synthetic 3D defects "
+                   statistic="pseudo: image and pixel thresholds of the highest F1 between "
+                             "held-out normals (and shifted copies"
+                             + (f"; the image threshold also {len(line_scores)} line photos"
+                                if line_scores else "")
+                             + ") and synthetic 3D defects "
                              f"on the product's cloud added to the held-out photos, with at "
                              f"most {false_alarm_budget(len(n_sure)):.0%} false alarms on the "
                              f"normals, at most their median + {z} robust sigmas; images "

@@ -137,6 +137,12 @@ def test_bench_store_keeps_the_memory_bound(tiny_model, tiny_class, capsys):
     assert out["detections_per_s_per_core"] > 0 and out["tensor_mb_per_model"] > 0
 
 
+def test_calibrate_refuses_a_good_folder_without_images(tiny_model, tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="no images"):
+        main(["calibrate", str(tiny_model), "--good", str(tmp_path / "empty")])
+
+
 def test_calibrate_writes_the_field_the_thresholds_go_with(tiny_model, tmp_path, capsys):
     import shutil
 

@@ -153,6 +153,31 @@ def test_a_held_out_photo_whose_pose_is_lost_sets_neither_weights_nor_field(mode
     assert cal["normal_error_level"] == pytest.approx(ref["normal_error_level"], rel=1e-5)
 
 
+def test_good_line_photos_join_the_normals_of_the_image_threshold(tiny_model, tiny_class):
+    from core.anomaly import calibrate
+    from core.anomaly.calibrate import f1_threshold, false_alarm_budget, robust_threshold
+    from core.io.images import read_image
+
+    model = ProductModel.load(tiny_model)
+    det = Detector(model)
+    line = [read_image(p) for p in sorted((tiny_class / "test" / "good").glob("*.png"))]
+    noise = torch.rand(line[0].shape, generator=torch.Generator().manual_seed(1))
+    cal = calibrate(det, model.holdout_views[:2], shifts=0, line_photos=line + [noise])
+    assert cal["line_photos"] == len(line) + 1
+    assert len(cal["line_scores"]) == len(line)  # the lost noise photo says nothing of normals
+    # each scored as the line scores it, with the calibration the model now has
+    for img, s in zip(line, cal["line_scores"]):
+        assert det.detect(img).score == pytest.approx(s, rel=1e-4)
+    lo = cal["uncertain_below"]
+    normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"]) if a >= lo]
+    normals += cal["line_scores"]
+    defects = [d["score"] for d in cal["pseudo_defects"] if d["agreement"] >= lo]
+    assert cal["image_threshold"] == pytest.approx(min(
+        f1_threshold(normals, defects, false_alarm_budget(len(normals))),
+        robust_threshold(normals)))
+    assert "line photos" in cal["statistic"]
+
+
 def test_robust_calibration_is_median_plus_six_sigmas_of_the_views(model):
     from core.anomaly import calibrate
     from core.anomaly.calibrate import robust_threshold
