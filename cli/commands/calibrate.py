@@ -30,9 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--good", type=existing_path, metavar="DIR",
                    help="a folder of defect-free photos from the line (any pose, the views' "
                         "aspect): each is scored as detection scores it, and they join the "
-                        "held-out views for the image threshold; with only ~10 held-out "
-                        "views the false-alarm rate is about 1 in 10, and some 40 good "
-                        "photos from the line pin it down")
+                        "held-out views for the image threshold. About 10 held-out views "
+                        "bound the false-alarm rate only to about 1 in 10; some 40 photos of "
+                        "the poses the line sees set it for those (at some cost in recall "
+                        "where they score higher than the held-out views)")
 
 
 def run(args: argparse.Namespace) -> int:
