@@ -252,8 +252,8 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         cal.update(image_threshold=image_threshold, pixel_threshold=pixel_threshold,
                    statistic="pseudo: image and pixel thresholds of the highest F1 between "
                              "held-out normals (and shifted copies"
-                             + (f"; the image threshold also {len(line_scores)} line photos"
-                                if line_scores else "")
+                             + (f"; for the image threshold also {len(line_scores)} good "
+                                f"photos from the line" if line_scores else "")
                              + ") and synthetic 3D defects "
                              f"on the product's cloud added to the held-out photos, with at "
                              f"most {false_alarm_budget(len(n_sure)):.0%} false alarms on the "

@@ -175,7 +175,7 @@ def test_good_line_photos_join_the_normals_of_the_image_threshold(tiny_model, ti
     assert cal["image_threshold"] == pytest.approx(min(
         f1_threshold(normals, defects, false_alarm_budget(len(normals))),
         robust_threshold(normals)))
-    assert "line photos" in cal["statistic"]
+    assert f"also {len(line)} good photos from the line" in cal["statistic"]
 
 
 def test_robust_calibration_is_median_plus_six_sigmas_of_the_views(model):
