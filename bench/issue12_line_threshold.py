@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 
-from core.anomaly.calibrate import f1_threshold, robust_threshold
+from core.anomaly.calibrate import f1_threshold, robust_threshold, with_good_scores
 
 
 def threshold(normals, defects, budget):
@@ -42,10 +42,15 @@ if __name__ == "__main__":
         normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"]) if a >= lo]
         defects = [p["score"] for p in cal["pseudo_defects"] if p["agreement"] >= lo]
         extra = [r["score"] for r in json.load(open(line)) if r["verdict"] != "uncertain"]
+        # the library's own rule (what `calibrate --add-good` and the service's good-photos
+        # route do) gives the 5 % variant's threshold
+        lib = with_good_scores(cal, extra)["image_threshold"]
         out = []
         for name, use, b in VARIANTS:
             n = normals + extra if use else normals
             thr = threshold(n, defects, max(b, 1.0 / len(n)) if b else 0.0)
+            if use and b == 0.05:
+                assert abs(thr - lib) <= 1e-9 * abs(lib), (thr, lib)
             res = verdicts(d["rows"], thr)
             table[name].append(res)
             out.append(f"{res[0]:.2f}/{res[1]:.0%}/{res[2]:.0%} (t {thr:.2f})")

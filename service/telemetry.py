@@ -45,6 +45,10 @@ class Metrics:
                                 buckets=LATENCY_BUCKETS, registry=self.registry)
         self.detections = Counter("splatpose_detections_total", "Images inspected",
                                   ["label"], registry=self.registry)
+        self.good_photos = Counter("splatpose_good_photos_total",
+                                   "Good photos from the line sent for the image threshold, "
+                                   "by whether they were added", ["added"],
+                                   registry=self.registry)
         self.build = Info("splatpose_build", "Versions of this build", registry=self.registry)
         self.build.info(_build_info())
 

@@ -36,7 +36,11 @@ From them:
   normalised score.
 
 All is stored in the model's metadata (``calibration``), with the scores it came from; the
-field's values per Gaussian in its extras (``normal_error``).
+field's values per Gaussian in its extras (``normal_error``). Because the scores are stored,
+the image threshold can be derived again without detecting anything
+(:func:`image_operating_point`): good photos from the line, detected as the line detects
+them, join the normals that way (:func:`add_good_photos`, :func:`with_good_scores`; the
+service's ``POST /models/{id}/good-photos``).
 """
 
 from __future__ import annotations
@@ -141,9 +145,9 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     (:mod:`core.anomaly.normal_error`), stored in the model's extras.
 
     ``line_photos`` (``[3, H, W]`` each, in [0, 1]): defect-free photos of the part from the
-    line, at unknown poses. Each is scored as detection would score it (its pose estimated,
-    the whole field), and those whose pose is found join the held-out normals for the image
-    threshold. They do not set the weights, the field or the pixel threshold."""
+    line, at unknown poses, added afterwards with :func:`add_good_photos`: each is detected
+    with the new calibration, and those whose pose is found join the held-out normals for
+    the image threshold. They do not set the weights, the field or the pixel threshold."""
     if not views:
         raise ValueError("calibration needs at least one defect-free view")
     if statistic not in STATISTICS:
@@ -194,21 +198,6 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         detector.model.extras[NORMAL_ERROR] = field.cpu()
 
     cal["uncertain_below"] = uncertain_below
-    n_sure = [s for s, ok in zip(n_scores, sure) if ok]
-    line_scores: list[float] = []
-    if line_photos:
-        full_field = field_of_others(None) if field_of_others is not None else None
-        for k, img in enumerate(line_photos):
-            t, a, cam = run(img)
-            if a >= uncertain_below:  # the line would call it uncertain: not a normal's score
-                amap = detector.combine(t, weights)
-                if full_field is not None:
-                    amap = full_field.normalise(amap, cam)
-                line_scores.append(float(amap.max()))
-            if progress:
-                progress(f"calibration: line photo {k + 1}/{len(line_photos)}")
-        cal.update(line_photos=len(line_photos), line_scores=line_scores)
-        n_sure = n_sure + line_scores
     defects = []
     cloud = detector.cloud.to("cpu")
     for vi, v in enumerate(views):  # pseudo-defects: expected recall and report, always
@@ -225,55 +214,153 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
                             "mask": pd.mask.cpu(), "image": pd.image})
             if progress:
                 progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
+    cal["z"] = z
     if statistic == "robust" or not defects:
-        image_threshold = robust_threshold(n_scores + line_scores, z)
-        inliers = [m for m, s in zip(n_maps, n_scores) if s <= image_threshold]
+        cal["operating_point"] = "robust"
+        # the pixel threshold from the normals under their own robust threshold
+        inliers = [m for m, s in zip(n_maps, n_scores) if s <= robust_threshold(n_scores, z)]
         pixels = torch.cat([m.flatten() for m in inliers])
         if pixels.numel() > 4_000_000:  # torch.quantile's input limit is 16M; subsample
             pixels = pixels[torch.from_numpy(rng.choice(pixels.numel(), 4_000_000,
                                                         replace=False))]
-        cal.update(image_threshold=image_threshold,
-                   pixel_threshold=(1 + margin) * float(torch.quantile(pixels, pixel_quantile)),
-                   margin=margin, outliers=len(n_maps) - len(inliers),
-                   statistic=f"robust: image median + {z} x 1.4826 x MAD of held-out scores; "
-                             f"pixel (1+{margin}) x {pixel_quantile} quantile of their maps"
-                             + ("" if statistic == "robust" else
-                                " (no visible pseudo-defect could be drawn on the cloud)"))
+        cal.update(pixel_threshold=(1 + margin) * float(torch.quantile(pixels, pixel_quantile)),
+                   margin=margin, pixel_quantile=pixel_quantile,
+                   outliers=len(n_maps) - len(inliers), no_visible_pseudo_defect=statistic != "robust")
     else:
+        cal["operating_point"] = "pseudo"
         confident = [d for d in defects if d["agreement"] >= uncertain_below] or defects
-        f1_thr = f1_threshold(n_sure, [d["score"] for d in confident],
-                              false_alarm_budget(len(n_sure)))
-        cap = robust_threshold(n_sure, z)
-        image_threshold = min(f1_thr, cap)
-        cal.update(f1_threshold=f1_thr, robust_threshold=cap)
         n_small = [resize_map(m, size[::-1]).cpu() for m, ok in zip(n_maps, sure) if ok]
-        pixel_threshold = _pixel_f1_threshold([d["map"] for d in confident],
-                                              [d["mask"] for d in confident], n_small, rng)
-        cal.update(image_threshold=image_threshold, pixel_threshold=pixel_threshold,
-                   statistic="pseudo: image and pixel thresholds of the highest F1 between "
-                             "held-out normals (and shifted copies"
-                             + (f"; for the image threshold also {len(line_scores)} good "
-                                f"photos from the line" if line_scores else "")
-                             + ") and synthetic 3D defects "
-                             f"on the product's cloud added to the held-out photos, with at "
-                             f"most {false_alarm_budget(len(n_sure)):.0%} false alarms on the "
-                             f"normals, at most their median + {z} robust sigmas; images "
-                             f"whose pose agreement is below {uncertain_below:.2f} are "
-                             f"uncertain and left out")
-    t = cal["image_threshold"]
-    cal["false_alarm_rate"] = float(np.mean(np.asarray(n_sure) > t))
+        cal["pixel_threshold"] = _pixel_f1_threshold([d["map"] for d in confident],
+                                                     [d["mask"] for d in confident], n_small,
+                                                     rng)
     if defects:
-        cal.update(pseudo_defects=[{k: d[k] for k in ("kind", "area", "score", "agreement")}
-                                   for d in defects],
-                   expected_recall=expected_recall(defects, t),
-                   uncertain_rate=float(np.mean([not ok for ok in found]
-                                                + [d["agreement"] < uncertain_below
-                                                   for d in defects])))
+        cal["pseudo_defects"] = [{k: d[k] for k in ("kind", "area", "score", "agreement")}
+                                 for d in defects]
+        cal["uncertain_rate"] = float(np.mean([not ok for ok in found]
+                                              + [d["agreement"] < uncertain_below
+                                                 for d in defects]))
+    cal = image_operating_point(cal)
+    detector.apply_calibration(dict(cal))
+    if line_photos:
+        cal = add_good_photos(detector, line_photos, progress=progress)
+    if defects:
         cal["examples"] = defects[:6]  # for the report; not stored (see strip_examples)
-    n_med = float(np.median(n_sure))
-    spread = 1.4826 * float(np.median(np.abs(np.asarray(n_sure) - n_med)))
-    cal["score_spread"] = max(spread, 0.05 * abs(cal["image_threshold"]))
-    detector.apply_calibration(strip_examples(cal))
+    return cal
+
+
+def _normal_scores(cal: dict) -> list[float]:
+    """The scores of the calibration normals whose pose was found (all of them when none
+    was), then the good line photos': the normals of the image threshold."""
+    lo = cal.get("uncertain_below")
+    scores, agree = list(cal.get("scores") or []), cal.get("pose_agreement_normal")
+    if lo is not None and agree is not None and len(agree) == len(scores):
+        found = [s for s, a in zip(scores, agree) if a >= lo]
+        scores = found or scores
+    return scores + [float(s) for s in cal.get("line_scores") or []]
+
+
+def image_operating_point(cal: dict) -> dict:
+    """``cal`` with its image threshold, false-alarm rate, expected recall, score spread and
+    statistic derived (again) from the scores it stores: the normals' (``scores``, those with
+    ``pose_agreement_normal >= uncertain_below``), the good line photos' (``line_scores``)
+    and the pseudo-defects' (``pseudo_defects``). The pixel threshold is left as it is."""
+    cal = dict(cal)
+    z = float(cal.get("z", 6.0))
+    normals = _normal_scores(cal)
+    lo = cal.get("uncertain_below")
+    defects = cal.get("pseudo_defects") or []
+    n_line = len(cal.get("line_scores") or [])
+    line = f"; for the image threshold also {n_line} good photos from the line" if n_line else ""
+    point = cal.get("operating_point") or str(cal.get("statistic", "pseudo")).split(":")[0]
+    if point == "robust" or not defects:
+        t = robust_threshold(normals, z)
+        note = (" (no visible pseudo-defect could be drawn on the cloud)"
+                if cal.get("no_visible_pseudo_defect") else "")
+        cal.update(image_threshold=t, statistic=(
+            f"robust: image median + {z:g} x 1.4826 x MAD of held-out scores{line}; pixel "
+            f"(1+{cal.get('margin', 0.1)}) x {cal.get('pixel_quantile', 0.999)} quantile of "
+            f"their maps{note}"))
+    else:
+        confident = [d for d in defects if lo is None or d["agreement"] >= lo] or defects
+        budget = false_alarm_budget(len(normals))
+        f1_thr = f1_threshold(normals, [d["score"] for d in confident], budget)
+        cap = robust_threshold(normals, z)
+        t = min(f1_thr, cap)
+        cal.update(image_threshold=t, f1_threshold=f1_thr, robust_threshold=cap, statistic=(
+            "pseudo: image and pixel thresholds of the highest F1 between held-out normals "
+            f"(and shifted copies{line}) and synthetic 3D defects on the product's cloud "
+            f"added to the held-out photos, with at most {budget:.0%} false alarms on the "
+            f"normals, at most their median + {z:g} robust sigmas; images whose pose "
+            f"agreement is below {lo if lo is not None else 0:.2f} are uncertain and left out"))
+    cal["false_alarm_rate"] = float(np.mean(np.asarray(normals) > t))
+    if defects:
+        cal["expected_recall"] = expected_recall(defects, t)
+    med = float(np.median(normals))
+    spread = 1.4826 * float(np.median(np.abs(np.asarray(normals) - med)))
+    cal["score_spread"] = max(spread, 0.05 * abs(t))
+    return cal
+
+
+MAX_LINE_SCORES = 1000  # good line photos kept for the image threshold (the newest)
+
+
+def require_calibration(cal: dict) -> None:
+    """``ValueError`` unless ``cal`` is a calibration whose image threshold can be derived
+    again from its stored scores."""
+    if not cal.get("image_threshold") or cal.get("uncertain_below") is None \
+            or not cal.get("scores"):
+        raise ValueError("the model has no calibration to add good photos to; calibrate it "
+                         "first")
+
+
+def with_good_scores(cal: dict, scores: list[float], photos: int | None = None) -> dict:
+    """``cal`` with the scores of more good line photos (those whose pose was found) added to
+    its ``line_scores`` (the newest :data:`MAX_LINE_SCORES` kept) and the image threshold
+    derived again (:func:`image_operating_point`); ``photos``: how many photos were sent
+    (default ``len(scores)``), counted in ``line_photos``."""
+    require_calibration(cal)
+    if any(not np.isfinite(s) for s in scores):
+        raise ValueError("a good photo's score is not finite")
+    kept = (list(cal.get("line_scores") or []) + [float(s) for s in scores])[-MAX_LINE_SCORES:]
+    sent = int(cal.get("line_photos") or 0) + (len(scores) if photos is None else photos)
+    return image_operating_point({**cal, "line_scores": kept, "line_photos": sent})
+
+
+def without_good_scores(cal: dict) -> dict:
+    """``cal`` without good line photos: the image threshold of the held-out views alone."""
+    require_calibration(cal)
+    rest = {k: v for k, v in cal.items() if k not in ("line_scores", "line_photos")}
+    return image_operating_point(rest)
+
+
+def good_photo_score(detector, result) -> float | None:
+    """A detection ``result`` of a photo known to be good, as a normal of the image
+    threshold: its score, or ``None`` when the pose was not found (agreement below the
+    calibrated minimum: the line would call it uncertain, so it says nothing of normals)."""
+    lo = detector.uncertain_below
+    if lo is None or not result.pose_agreement >= lo:
+        return None
+    return float(result.score)
+
+
+def add_good_photos(detector, photos: list[Tensor],
+                    progress: Callable[[str], None] | None = None) -> dict:
+    """Score defect-free ``photos`` (``[3, H, W]`` each, in [0, 1], any pose) from the line
+    exactly as detection scores them; those whose pose is found join the normals of the
+    image threshold (:func:`with_good_scores`). The weights, the normal-error field and the
+    pixel threshold stay. Applies and returns the new calibration (its ``line_photos``
+    counts every photo sent)."""
+    cal = detector.model.metadata.get("calibration") or {}
+    require_calibration(cal)
+    scores = []
+    for k, img in enumerate(photos):
+        s = good_photo_score(detector, detector.detect(img))
+        if s is not None:
+            scores.append(s)
+        if progress:
+            progress(f"calibration: good photo {k + 1}/{len(photos)}")
+    cal = with_good_scores(strip_examples(cal), scores, photos=len(photos))
+    detector.apply_calibration(dict(cal))
     return cal
 
 

@@ -55,7 +55,8 @@ def calibration_report(cal: dict, tile: int = 120) -> np.ndarray:
     """RGB uint8: the histogram above a row of example pseudo-defects (the photo with the
     defect, its mask outlined in green, its kind and score)."""
     defects = cal.get("pseudo_defects", [])
-    hist = score_histogram(cal["scores"], [d["score"] for d in defects], cal["image_threshold"])
+    normals = list(cal["scores"]) + list(cal.get("line_scores") or [])  # with line photos
+    hist = score_histogram(normals, [d["score"] for d in defects], cal["image_threshold"])
     panels = []
     for ex in cal.get("examples", []):
         img = cv2.resize(to_uint8(ex["image"]), (tile, tile), interpolation=cv2.INTER_NEAREST)

@@ -113,6 +113,25 @@ class Thresholds(BaseModel):
     expected_recall: Optional[dict] = Field(
         None, description="share of synthetic defects of each kind (and size) the threshold "
                           "catches, measured at calibration")
+    good_photos: int = Field(0, description="good photos from the line among the normals of "
+                                            "the calibrated image threshold "
+                                            "(`POST /models/{id}/good-photos`)")
+    calibration_false_alarm_rate: Optional[float] = Field(
+        None, description="share of the calibration's normals (held-out views and good line "
+                          "photos) above the calibrated image threshold")
+
+
+class GoodPhoto(BaseModel):
+    """What a good photo from the line did to the model's image threshold."""
+
+    model_id: str
+    added: bool = Field(description="true when the photo joined the normals of the image "
+                                    "threshold; false when its pose was not found")
+    reason: Optional[str] = Field(None, description="why it was not added")
+    score: float = Field(description="its raw image score, as detection scores it")
+    label_before: str = Field(description="the label detection gave it before it was added")
+    pose_agreement: Optional[float] = None
+    thresholds: Thresholds = Field(description="the thresholds after it")
 
 
 class Model(BaseModel):

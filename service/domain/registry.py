@@ -27,6 +27,7 @@ share and a threshold change takes alone (``serialize_per_model``: one detection
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import re
@@ -42,12 +43,29 @@ from typing import Any, Optional
 
 from core.io.jsonio import json_number, write_json_atomic
 
-from .errors import BadInput, NotFound, UnusableModel
+from .errors import BadInput, Conflict, NotFound, UnusableModel
 
 log = logging.getLogger("splatpose.registry")
 ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 OVERRIDE_KEYS = ("image_threshold", "pixel_threshold", "sensitivity")
 CHECK_S = 0.25  # a model's model.json is stat'ed at most this often before it is used
+LOCK_FILE = ".model.lock"  # in a model's folder: flock'ed while its calibration changes
+
+
+@contextmanager
+def _file_lock(path: Path):
+    """An exclusive ``flock`` on ``path`` (created when missing; the folder must exist):
+    processes sharing the store change a model's ``model.json`` one at a time."""
+    try:
+        fd = open(path, "a")
+    except FileNotFoundError:
+        raise _not_found(path.parent.name) from None
+    with fd:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
 
 
 def _signature(path: Path) -> tuple[int, int] | None:
@@ -484,6 +502,40 @@ class ModelRegistry:
                 entry.detector.set_background(plate)
                 entry.detector.model.metadata = dict(meta)
 
+    # --- good photos from the line -------------------------------------------------------------
+    def update_calibration(self, entry: ModelEntry, change) -> dict:
+        """Replace the model's calibration by ``change(calibration)`` (a pure function of the
+        stored one, e.g. :func:`core.anomaly.calibrate.with_good_scores`), persist it and
+        apply it to the loaded detector, overrides kept. The calibration is read from
+        ``model.json`` under an exclusive file lock, so that replicas writing the same model
+        at once do not lose each other's change. Returns the new calibration."""
+        with entry.gate.exclusive(), entry.load_lock, _file_lock(entry.path / LOCK_FILE):
+            self._check_registered(entry)
+            try:
+                meta = json.loads((entry.path / "model.json").read_text())
+            except FileNotFoundError:
+                raise _not_found(entry.id) from None
+            except (OSError, ValueError) as exc:
+                raise UnusableModel(f"model {entry.id}: model.json unreadable: {exc}") from exc
+            try:
+                cal = change(dict(meta.get("calibration") or {}))
+            except ValueError as exc:
+                raise Conflict(f"model {entry.id}: {exc}", kind="not-calibrated") from exc
+            meta["calibration"] = cal
+            try:
+                write_json_atomic(entry.path / "model.json", meta, create_parent=False)
+            except FileNotFoundError:
+                raise _not_found(entry.id) from None
+            entry.metadata = meta
+            entry.signature = _signature(entry.path)
+            det = entry.detector
+            if det is not None:
+                det.apply_calibration(dict(cal))  # a copy: overrides must not write into it
+                if entry.overrides:
+                    det.set_thresholds(**entry.overrides)
+                det.model.metadata["overrides"] = dict(entry.overrides)
+            return cal
+
     def _check_registered(self, entry: ModelEntry) -> None:
         with self._lock:
             if self._entries.get(entry.id) is not entry:
@@ -517,7 +569,9 @@ class ModelRegistry:
                 "calibrated_image_threshold": json_number(cal.get("image_threshold")),
                 "calibrated_pixel_threshold": json_number(cal.get("pixel_threshold")),
                 "overridden": bool(o), "uncertain_below": json_number(cal.get("uncertain_below")),
-                "statistic": cal.get("statistic"), "expected_recall": cal.get("expected_recall")}
+                "statistic": cal.get("statistic"), "expected_recall": cal.get("expected_recall"),
+                "good_photos": len(cal.get("line_scores") or []),
+                "calibration_false_alarm_rate": json_number(cal.get("false_alarm_rate"))}
 
 
 def effective_thresholds(det) -> tuple[float | None, float | None]:

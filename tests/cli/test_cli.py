@@ -143,6 +143,29 @@ def test_calibrate_refuses_a_good_folder_without_images(tiny_model, tmp_path):
         main(["calibrate", str(tiny_model), "--good", str(tmp_path / "empty")])
 
 
+def test_calibrate_add_good_keeps_the_calibration_and_adds_the_photos(tiny_model, tiny_class,
+                                                                     tmp_path, capsys):
+    import shutil
+
+    from core.anomaly import Detector
+    from core.anomaly.calibrate import with_good_scores
+
+    model = tmp_path / "m"
+    shutil.copytree(tiny_model, model)
+    before = json.loads((model / "model.json").read_text())["calibration"]
+    good = tiny_class / "test" / "good"
+    assert main(["calibrate", str(model), "--add-good", str(good)]) == 0
+    det = Detector.load(model)
+    cal = det.model.metadata["calibration"]
+    assert cal["term_weights"] == before["term_weights"]  # not calibrated again
+    assert cal["line_photos"] == len(list(good.glob("*.png")))
+    assert cal["image_threshold"] == pytest.approx(
+        with_good_scores(before, cal["line_scores"])["image_threshold"])
+    assert "good line photos in the image threshold" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one or the other
+        main(["calibrate", str(model), "--add-good", str(good), "--good", str(good)])
+
+
 def test_calibrate_writes_the_field_the_thresholds_go_with(tiny_model, tmp_path, capsys):
     import shutil
 

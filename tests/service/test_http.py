@@ -486,6 +486,60 @@ def test_background_plate_is_stored_used_and_removed(tmp_path, trained, synth_cl
         assert r.json()["background"] == "none"
 
 
+def test_good_photos_join_the_image_threshold_persist_and_are_forgotten(tmp_path, tiny_model,
+                                                                       tiny_class):
+    """Good line photos (POST): each is detected, one whose pose is found joins the normals
+    of the image threshold, the new threshold is what detection uses and survives a restart;
+    a photo of something else is not added; DELETE goes back to the held-out views. (The
+    shared tiny model of the core tests: the service's 30-iteration model finds no pose.)"""
+    from core.anomaly.calibrate import with_good_scores
+
+    root = tmp_path / "svc"
+    mid = "tiny"
+    shutil.copytree(tiny_model, root / "models" / mid)
+    model_json = root / "models" / mid / "model.json"
+    cal = json.loads(model_json.read_text())["calibration"]
+    good = (tiny_class / "test" / "good" / "0.png").read_bytes()
+    noise = png(np.random.default_rng(0).integers(0, 256, (40, 40, 3), dtype=np.uint8))
+    with client(root) as c:
+        is_problem(c.post("/models/nope/good-photos", content=good,
+                          headers={"content-type": "image/png"}), 404)
+        is_problem(c.post(f"/models/{mid}/good-photos", content=b"not an image",
+                          headers={"content-type": "image/png"}), 415)
+        is_problem(c.delete(f"/models/{mid}/good-photos"), 404)  # none yet
+        r = c.post(f"/models/{mid}/good-photos", files={"image": ("0.png", good)})
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["added"] and out["reason"] is None, out
+        th = out["thresholds"]
+        assert th["good_photos"] == 1
+        expected = with_good_scores(cal, [out["score"]])["image_threshold"]
+        assert th["calibrated_image_threshold"] == pytest.approx(expected)
+        assert th["image_threshold"] == pytest.approx(expected)  # sensitivity 0.5
+        r = c.post(f"/models/{mid}/good-photos", content=noise,
+                   headers={"content-type": "image/png"})
+        out = r.json()
+        assert r.status_code == 200 and not out["added"], out
+        assert out["label_before"] == "uncertain" and out["reason"].startswith("not added")
+        assert out["thresholds"]["good_photos"] == 1
+        d = c.post(f"/models/{mid}/detect", content=good, headers={"content-type": "image/png"})
+        assert d.json()["image_threshold"] == pytest.approx(expected)
+        metrics = c.get("/metrics").text
+        assert 'splatpose_good_photos_total{added="true"} 1.0' in metrics
+        assert 'splatpose_good_photos_total{added="false"} 1.0' in metrics
+    stored = json.loads(model_json.read_text())["calibration"]
+    assert len(stored["line_scores"]) == 1 and stored["line_photos"] == 1
+    with client(root) as c:  # kept over a restart
+        th = c.get(f"/models/{mid}").json()["thresholds"]
+        assert th["good_photos"] == 1
+        assert th["calibrated_image_threshold"] == pytest.approx(expected)
+        assert c.delete(f"/models/{mid}/good-photos").status_code == 204
+        th = c.get(f"/models/{mid}").json()["thresholds"]
+        assert th["good_photos"] == 0
+        assert th["calibrated_image_threshold"] == pytest.approx(cal["image_threshold"])
+        is_problem(c.delete(f"/models/{mid}/good-photos"), 404)
+
+
 def test_a_neus_capture_in_an_archive_trains_and_detects(tmp_path, synth_class):
     """A real-capture layout through the service: the class's views as a NeuS scene (K [R|t]
     projections, masks), zipped; the job trains it and the model inspects a view."""

@@ -9,15 +9,17 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
+from core.anomaly.calibrate import with_good_scores, without_good_scores
 from core.io.jsonio import json_number
 from core.io.model_dir import BACKGROUND
 
-from ...domain.errors import NotFound
+from ...domain.errors import Conflict, NotFound
 from ...domain.intake import TrainingRequest, submit_training
 from ...domain.registry import ModelEntry, ModelRegistry
 from ..auth import DETECT, MANAGE
 from ..deps import (
     JobsDep,
+    MetricsDep,
     RegistryDep,
     SettingsDep,
     check_fields,
@@ -29,6 +31,7 @@ from ..deps import (
 from ..errors import Problem, bad_input, responses
 from ..schemas import (
     PRODUCT_PATTERN,
+    GoodPhoto,
     Job,
     Model,
     ModelList,
@@ -289,4 +292,62 @@ async def get_background(model_id: str, registry: RegistryDep) -> Response:
 async def delete_background(model_id: str, registry: RegistryDep) -> Response:
     entry = registry.get(model_id)
     await asyncio.to_thread(registry.set_background, entry, None)
+    return Response(status_code=204)
+
+
+@router.post("/{model_id}/good-photos", response_model=GoodPhoto, dependencies=[MANAGE],
+             summary="Add a good photo from the line to the normals of the image threshold",
+             description="A photo of a part known to be good (any pose, the views' aspect), "
+                         "as the line takes them. It is inspected as `detect` inspects it; "
+                         "when its pose is found, its score joins the calibration's normals "
+                         "(the held-out views) and the image threshold is derived again: the "
+                         "highest F1 against the model's synthetic defects with at most 5 % "
+                         "false alarms on all normals. The term weights, the normal-error "
+                         "field and the pixel threshold stay. About 10 held-out views bound "
+                         "the false-alarm rate only to about 1 in 10; some 40 good photos of "
+                         "the poses the line sees set it for those (at some cost in recall "
+                         "where they score higher than the held-out views). Send a random "
+                         "sample of good parts, not only the false alarms: those alone would "
+                         "lift the threshold above the defects. The newest 1000 are kept; "
+                         "persisted in `model.json`; overrides (`PATCH`) stay in force.",
+             openapi_extra={"requestBody": {"required": True, "content": {
+                 "multipart/form-data": {"schema": {"type": "object", "required": ["image"],
+                                                    "properties": {"image": {
+                                                        "type": "string",
+                                                        "format": "binary"}}}},
+                 "image/png": {"schema": {"type": "string", "format": "binary"}},
+                 "image/jpeg": {"schema": {"type": "string", "format": "binary"}}}}},
+             responses=responses(400, 404, 409, 413, 415, 422, 503))
+async def add_good_photo(model_id: str, request: Request, registry: RegistryDep,
+                         settings: SettingsDep, metrics: MetricsDep) -> GoodPhoto:
+    from .detect import read_image_request, run_inspection
+
+    entry = registry.get(model_id)
+    data, fields = await read_image_request(request, settings, allow_model=False)
+    out = await run_inspection(request, entry, data, fields["_name"], fields["_size"],
+                               settings, registry, metrics, want_map=False, want_mask=False)
+    if out.label == "uncalibrated":
+        raise Conflict(f"model {entry.id} has no calibration to add good photos to; "
+                       f"calibrate it first", kind="not-calibrated")
+    added = out.label != "uncertain"
+    if added:
+        score = out.score
+        await asyncio.to_thread(registry.update_calibration, entry,
+                                lambda cal: with_good_scores(cal, [score]))
+    metrics.good_photos.labels(str(added).lower()).inc()
+    return GoodPhoto(model_id=entry.id, added=added, score=out.score, label_before=out.label,
+                     reason=None if added else f"not added: {out.reason}",
+                     pose_agreement=out.pose_agreement,
+                     thresholds=Thresholds(**registry.thresholds(entry)))
+
+
+@router.delete("/{model_id}/good-photos", status_code=204, dependencies=[MANAGE],
+               summary="Forget the good line photos (back to the held-out views' threshold)",
+               responses=responses(404, 409, 422), response_class=Response)
+async def delete_good_photos(model_id: str, registry: RegistryDep) -> Response:
+    entry = registry.get(model_id)
+    if not (entry.metadata.get("calibration") or {}).get("line_scores"):
+        raise NotFound(f"model {model_id} has no good photos from the line",
+                       kind="good-photos-not-found")
+    await asyncio.to_thread(registry.update_calibration, entry, without_good_scores)
     return Response(status_code=204)

@@ -178,6 +178,46 @@ def test_good_line_photos_join_the_normals_of_the_image_threshold(tiny_model, ti
     assert f"also {len(line)} good photos from the line" in cal["statistic"]
 
 
+def test_the_stored_scores_give_the_stored_image_threshold_again(tiny_model):
+    """What training stored is enough to derive the image threshold again, unchanged: the
+    base on which good line photos are added without detecting anything twice."""
+    from core.anomaly.calibrate import image_operating_point
+
+    cal = ProductModel.load(tiny_model).metadata["calibration"]
+    again = image_operating_point(cal)
+    for key in ("image_threshold", "false_alarm_rate", "score_spread", "statistic",
+                "expected_recall"):
+        assert again[key] == pytest.approx(cal[key]) if isinstance(cal[key], float) \
+            else again[key] == cal[key], key
+
+
+def test_good_scores_move_only_the_image_threshold_and_can_be_forgotten(tiny_model):
+    from core.anomaly.calibrate import MAX_LINE_SCORES, with_good_scores, without_good_scores
+
+    cal = ProductModel.load(tiny_model).metadata["calibration"]
+    top = max(cal["scores"])
+    # good photos scoring above every held-out normal: the threshold rises to keep them
+    # (almost all) normal
+    more = with_good_scores(cal, [top * 1.5] * 40, photos=41)
+    assert more["image_threshold"] > cal["image_threshold"]
+    assert more["line_photos"] == 41 and len(more["line_scores"]) == 40
+    assert "also 40 good photos from the line" in more["statistic"]
+    assert more["false_alarm_rate"] <= 0.05
+    for key in ("pixel_threshold", "term_weights", "uncertain_below", "normal_error_level"):
+        assert more[key] == cal[key], key
+    assert more["expected_recall"] != cal["expected_recall"] or \
+        all(d["score"] > more["image_threshold"] for d in cal["pseudo_defects"])
+    low = with_good_scores(more, [0.0] * (MAX_LINE_SCORES + 5))  # the newest kept
+    assert len(low["line_scores"]) == MAX_LINE_SCORES and max(low["line_scores"]) == 0.0
+    back = without_good_scores(more)
+    assert back["image_threshold"] == pytest.approx(cal["image_threshold"])
+    assert "line_scores" not in back and "from the line" not in back["statistic"]
+    with pytest.raises(ValueError, match="calibrate it first"):
+        with_good_scores({}, [1.0])
+    with pytest.raises(ValueError, match="not finite"):
+        with_good_scores(cal, [float("nan")])
+
+
 def test_robust_calibration_is_median_plus_six_sigmas_of_the_views(model):
     from core.anomaly import calibrate
     from core.anomaly.calibrate import robust_threshold
