@@ -524,14 +524,23 @@ def test_good_photos_join_the_image_threshold_persist_and_are_forgotten(tmp_path
         assert out["thresholds"]["good_photos"] == 1
         d = c.post(f"/models/{mid}/detect", content=good, headers={"content-type": "image/png"})
         assert d.json()["image_threshold"] == pytest.approx(expected)
+        # several at once: none lost (each merged into the stored calibration under a lock)
+        with ThreadPoolExecutor(3) as pool:
+            outs = list(pool.map(lambda _: c.post(f"/models/{mid}/good-photos", content=good,
+                                                  headers={"content-type": "image/png"}),
+                                 range(3)))
+        assert all(o.status_code == 200 and o.json()["added"] for o in outs)
+        stored = json.loads(model_json.read_text())["calibration"]
+        assert len(stored["line_scores"]) == 4 and stored["line_photos"] == 5
+        scores = stored["line_scores"]
+        expected = with_good_scores(cal, scores)["image_threshold"]
+        assert c.get(f"/models/{mid}").json()["thresholds"]["good_photos"] == 4
         metrics = c.get("/metrics").text
-        assert 'splatpose_good_photos_total{added="true"} 1.0' in metrics
+        assert 'splatpose_good_photos_total{added="true"} 4.0' in metrics
         assert 'splatpose_good_photos_total{added="false"} 1.0' in metrics
-    stored = json.loads(model_json.read_text())["calibration"]
-    assert len(stored["line_scores"]) == 1 and stored["line_photos"] == 1
     with client(root) as c:  # kept over a restart
         th = c.get(f"/models/{mid}").json()["thresholds"]
-        assert th["good_photos"] == 1
+        assert th["good_photos"] == 4
         assert th["calibrated_image_threshold"] == pytest.approx(expected)
         assert c.delete(f"/models/{mid}/good-photos").status_code == 204
         th = c.get(f"/models/{mid}").json()["thresholds"]

@@ -330,10 +330,9 @@ async def add_good_photo(model_id: str, request: Request, registry: RegistryDep,
         raise Conflict(f"model {entry.id} has no calibration to add good photos to; "
                        f"calibrate it first", kind="not-calibrated")
     added = out.label != "uncertain"
-    if added:
-        score = out.score
-        await asyncio.to_thread(registry.update_calibration, entry,
-                                lambda cal: with_good_scores(cal, [score]))
+    scores = [out.score] if added else []  # a lost pose says nothing of normals; counted
+    await asyncio.to_thread(registry.update_calibration, entry,
+                            lambda cal: with_good_scores(cal, scores, photos=1))
     metrics.good_photos.labels(str(added).lower()).inc()
     return GoodPhoto(model_id=entry.id, added=added, score=out.score, label_before=out.label,
                      reason=None if added else f"not added: {out.reason}",
