@@ -31,7 +31,7 @@ for v in det.model.holdout_views:
 print("test queries: rotation error of the estimated pose / of a refinement from the truth; "
       "the calibrated image score at the estimated pose / at the true camera")
 names = sys.argv[4:]  # named test images only, e.g. test/good/1.png (default: LIMIT of them)
-items = load_test_items(sys.argv[2], det.working_size)
+items = load_test_items(sys.argv[2], det.working_size, masks=det.mode != "scene")
 for it in [i for i in items if i.name in names] if names else subset(items, limit):
     q = det.working_image(it.image).to(det.device)
     truth = c2w(it.camera.world_to_cam)
