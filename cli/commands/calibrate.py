@@ -69,9 +69,10 @@ def run(args: argparse.Namespace) -> int:
         model.metadata.pop("calibration", None)  # derived anew (a stale field file cannot matter)
         det = Detector(model)
         views = det.model.holdout_views or det.model.train_views
-        good = _good_photos(args.good) if args.good is not None else None
-        cal = calibrate(det, views, statistic=args.statistic, margin=args.margin,
-                        line_photos=good)
+        cal = calibrate(det, views, statistic=args.statistic, margin=args.margin)
+        if args.good is not None:  # the report keeps the calibration's examples
+            cal = {**add_good_photos(det, _good_photos(args.good)),
+                   "examples": cal.get("examples", [])}
         det.model.save_extra(args.model, NORMAL_ERROR)  # the field the thresholds go with
         det.model.save_metadata(args.model)
         if "pseudo_defects" in cal:

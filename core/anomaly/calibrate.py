@@ -136,18 +136,13 @@ def _pixel_f1_threshold(maps: list[Tensor], masks: list[Tensor], normals: list[T
 def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts: int = 1,
               seed: int = 0, margin: float = 0.1, pixel_quantile: float = 0.999,
               z: float = 6.0, normal_error: bool = True,
-              line_photos: list[Tensor] | None = None,
               progress: Callable[[str], None] | None = None) -> dict:
     """Run ``detector`` (a :class:`core.anomaly.Detector`) on calibration images made from
     ``views`` (held-out, defect-free, with their cameras) and derive its term weights,
     thresholds and expected recall; returns the ``calibration`` metadata (also applied).
     With ``normal_error`` the maps are divided by the normal-error field
-    (:mod:`core.anomaly.normal_error`), stored in the model's extras.
-
-    ``line_photos`` (``[3, H, W]`` each, in [0, 1]): defect-free photos of the part from the
-    line, at unknown poses, added afterwards with :func:`add_good_photos`: each is detected
-    with the new calibration, and those whose pose is found join the held-out normals for
-    the image threshold. They do not set the weights, the field or the pixel threshold."""
+    (:mod:`core.anomaly.normal_error`), stored in the model's extras. Good photos from the
+    line join the normals of the image threshold afterwards (:func:`add_good_photos`)."""
     if not views:
         raise ValueError("calibration needs at least one defect-free view")
     if statistic not in STATISTICS:
@@ -241,8 +236,6 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
                                                  for d in defects]))
     cal = image_operating_point(cal)
     detector.apply_calibration(dict(cal))
-    if line_photos:
-        cal = add_good_photos(detector, line_photos, progress=progress)
     if defects:
         cal["examples"] = defects[:6]  # for the report; not stored (see strip_examples)
     return cal

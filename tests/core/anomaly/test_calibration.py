@@ -154,20 +154,25 @@ def test_a_held_out_photo_whose_pose_is_lost_sets_neither_weights_nor_field(mode
 
 
 def test_good_line_photos_join_the_normals_of_the_image_threshold(tiny_model, tiny_class):
-    from core.anomaly import calibrate
-    from core.anomaly.calibrate import f1_threshold, false_alarm_budget, robust_threshold
+    from core.anomaly.calibrate import (
+        add_good_photos,
+        f1_threshold,
+        false_alarm_budget,
+        robust_threshold,
+    )
     from core.io.images import read_image
 
-    model = ProductModel.load(tiny_model)
+    model = ProductModel.load(tiny_model)  # with the calibration training stored
     det = Detector(model)
     line = [read_image(p) for p in sorted((tiny_class / "test" / "good").glob("*.png"))]
     noise = torch.rand(line[0].shape, generator=torch.Generator().manual_seed(1))
-    cal = calibrate(det, model.holdout_views[:2], shifts=0, line_photos=line + [noise])
+    cal = add_good_photos(det, line + [noise])
     assert cal["line_photos"] == len(line) + 1
     assert len(cal["line_scores"]) == len(line)  # the lost noise photo says nothing of normals
     # each scored as the line scores it, with the calibration the model now has
     for img, s in zip(line, cal["line_scores"]):
         assert det.detect(img).score == pytest.approx(s, rel=1e-4)
+    assert det.image_threshold == cal["image_threshold"]
     lo = cal["uncertain_below"]
     normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"]) if a >= lo]
     normals += cal["line_scores"]
