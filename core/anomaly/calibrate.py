@@ -326,16 +326,6 @@ def without_good_scores(cal: dict) -> dict:
     return image_operating_point(rest)
 
 
-def good_photo_score(detector, result) -> float | None:
-    """A detection ``result`` of a photo known to be good, as a normal of the image
-    threshold: its score, or ``None`` when the pose was not found (agreement below the
-    calibrated minimum: the line would call it uncertain, so it says nothing of normals)."""
-    lo = detector.uncertain_below
-    if lo is None or not result.pose_agreement >= lo:
-        return None
-    return float(result.score)
-
-
 def add_good_photos(detector, photos: list[Tensor],
                     progress: Callable[[str], None] | None = None) -> dict:
     """Score defect-free ``photos`` (``[3, H, W]`` each, in [0, 1], any pose) from the line
@@ -347,9 +337,10 @@ def add_good_photos(detector, photos: list[Tensor],
     require_calibration(cal)
     scores = []
     for k, img in enumerate(photos):
-        s = good_photo_score(detector, detector.detect(img))
-        if s is not None:
-            scores.append(s)
+        result = detector.detect(img)
+        # a lost pose (the line would say uncertain) says nothing of normals
+        if result.pose_agreement >= detector.uncertain_below:
+            scores.append(float(result.score))
         if progress:
             progress(f"calibration: good photo {k + 1}/{len(photos)}")
     cal = with_good_scores(strip_examples(cal), scores, photos=len(photos))

@@ -456,12 +456,7 @@ class ModelRegistry:
             meta = dict(entry.metadata)
             meta["overrides"] = overrides
             self._check_registered(entry)
-            try:  # never re-create the folder of a model deleted meanwhile
-                write_json_atomic(entry.path / "model.json", meta, create_parent=False)
-            except FileNotFoundError:
-                raise _not_found(entry.id) from None
-            entry.metadata = meta
-            entry.signature = _signature(entry.path)  # our own write is no change
+            self._write_metadata(entry, meta)
             if entry.detector is not None:
                 entry.detector.model.metadata["overrides"] = dict(overrides)
 
@@ -492,12 +487,7 @@ class ModelRegistry:
             else:
                 meta["background"] = {"file": "background.png", "width": plate.shape[-1],
                                       "height": plate.shape[-2]}
-            try:
-                write_json_atomic(entry.path / "model.json", meta, create_parent=False)
-            except FileNotFoundError:
-                raise _not_found(entry.id) from None
-            entry.metadata = meta
-            entry.signature = _signature(entry.path)
+            self._write_metadata(entry, meta)
             if entry.detector is not None:
                 entry.detector.set_background(plate)
                 entry.detector.model.metadata = dict(meta)
@@ -522,12 +512,7 @@ class ModelRegistry:
             except ValueError as exc:
                 raise Conflict(f"model {entry.id}: {exc}", kind="not-calibrated") from exc
             meta["calibration"] = cal
-            try:
-                write_json_atomic(entry.path / "model.json", meta, create_parent=False)
-            except FileNotFoundError:
-                raise _not_found(entry.id) from None
-            entry.metadata = meta
-            entry.signature = _signature(entry.path)
+            self._write_metadata(entry, meta)
             det = entry.detector
             if det is not None:
                 det.apply_calibration(dict(cal))  # a copy: overrides must not write into it
@@ -535,6 +520,16 @@ class ModelRegistry:
                     det.set_thresholds(**entry.overrides)
                 det.model.metadata["overrides"] = dict(entry.overrides)
             return cal
+
+    def _write_metadata(self, entry: ModelEntry, meta: dict) -> None:
+        """Persist ``meta`` as the model's ``model.json`` (never re-creating the folder of a
+        model deleted meanwhile) and take it as the entry's; our own write is no change."""
+        try:
+            write_json_atomic(entry.path / "model.json", meta, create_parent=False)
+        except FileNotFoundError:
+            raise _not_found(entry.id) from None
+        entry.metadata = meta
+        entry.signature = _signature(entry.path)
 
     def _check_registered(self, entry: ModelEntry) -> None:
         with self._lock:
