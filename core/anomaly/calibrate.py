@@ -338,8 +338,7 @@ def add_good_photos(detector, photos: list[Tensor],
     scores = []
     for k, img in enumerate(photos):
         result = detector.detect(img)
-        # a lost pose (the line would say uncertain) says nothing of normals
-        if result.pose_agreement >= detector.uncertain_below:
+        if result.label != "uncertain":  # a lost pose says nothing of normals
             scores.append(float(result.score))
         if progress:
             progress(f"calibration: good photo {k + 1}/{len(photos)}")

@@ -518,7 +518,6 @@ class ModelRegistry:
                 det.apply_calibration(dict(cal))  # a copy: overrides must not write into it
                 if entry.overrides:
                     det.set_thresholds(**entry.overrides)
-                det.model.metadata["overrides"] = dict(entry.overrides)
             return cal
 
     def _write_metadata(self, entry: ModelEntry, meta: dict) -> None:
