@@ -2,7 +2,8 @@
 """What the second refinement after an exposure drift does to the pose. For each query under
 each condition: the drift the exposure fit finds at the first pose, and the pose errors of
 the first refinement and of a second one on the exposure-corrected photo (what detection does
-when the drift is above ``DetectConfig.rerefine_drift``). Writes one record per query.
+when the drift is above ``DetectConfig.rerefine_drift``), with the loss of each on the
+corrected photo. Writes one record per query.
 
     python bench/issue17_rerefine_drift.py MODEL DATA nerf-val|nerf-test|mad LIMIT OUT.json plain,bright0.8,...
 
@@ -20,6 +21,8 @@ from core.geometry.se3 import pose_errors
 from core.io import load_nerf_test
 from core.io.layouts import load_test_items
 from core.pose import refine
+from core.splat.loss import photometric_loss
+from core.splat.raster import render
 
 CONDITIONS = {"plain": lambda x: x, "bright0.8": lambda x: (x * 0.8).clamp(0, 1),
               "bright1.2": lambda x: (x * 1.2).clamp(0, 1),
@@ -43,6 +46,8 @@ for name in sys.argv[6].split(","):
         second = refine(det.cloud, [start], c.query, det.config.refine, det.background)
         truth = it.camera.cam_to_world
         (r0, t0), (r1, t1) = pose_errors(first.cam_to_world, truth), pose_errors(second.cam_to_world, truth)
-        rows.append(dict(cond=name, name=it.name, drift=c.exposure.drift, r0=r0, t0=t0, r1=r1, t1=t1))
-        print(f"{name} {it.name}: drift {c.exposure.drift:.3f}, rotation {r0:.4f} -> {r1:.4f}, translation {t0:.4f} -> {t1:.4f}", flush=True)
+        # the first pose's loss on the corrected photo, as the refinement states its own (unclamped)
+        l0 = float(photometric_loss(render(det.cloud, det.pose_camera(first), det.background).image, c.query))
+        rows.append(dict(cond=name, name=it.name, drift=c.exposure.drift, r0=r0, t0=t0, r1=r1, t1=t1, l0=l0, l1=second.loss))
+        print(f"{name} {it.name}: drift {c.exposure.drift:.3f}, rotation {r0:.4f} -> {r1:.4f}, translation {t0:.4f} -> {t1:.4f}, loss {l0:.5f} -> {second.loss:.5f}", flush=True)
 json.dump(rows, open(out, "w"))
