@@ -58,10 +58,13 @@ def _good_photos(folder: Path) -> list:
 
 def run(args: argparse.Namespace) -> int:
     model = ProductModel.load(args.model)
+    # read the photos first: a bad folder is refused before minutes of calibration
+    folder = args.add_good if args.add_good is not None else args.good
+    photos = _good_photos(folder) if folder is not None else None
     if args.add_good is not None:
         det = Detector(model)
         try:
-            cal = add_good_photos(det, _good_photos(args.add_good))
+            cal = add_good_photos(det, photos)
         except ValueError as e:
             raise SystemExit(f"error: {args.model}: {e}") from None
         det.model.save_metadata(args.model)
@@ -70,8 +73,8 @@ def run(args: argparse.Namespace) -> int:
         det = Detector(model)
         views = det.model.holdout_views or det.model.train_views
         cal = calibrate(det, views, statistic=args.statistic, margin=args.margin)
-        if args.good is not None:  # the report keeps the calibration's examples
-            cal = {**add_good_photos(det, _good_photos(args.good)),
+        if photos is not None:  # the report keeps the calibration's examples
+            cal = {**add_good_photos(det, photos),
                    "examples": cal.get("examples", [])}
         det.model.save_extra(args.model, NORMAL_ERROR)  # the field the thresholds go with
         det.model.save_metadata(args.model)

@@ -139,8 +139,9 @@ def test_bench_store_keeps_the_memory_bound(tiny_model, tiny_class, capsys):
 
 def test_calibrate_refuses_a_good_folder_without_images(tiny_model, tmp_path):
     (tmp_path / "empty").mkdir()
-    with pytest.raises(SystemExit, match="no images"):
-        main(["calibrate", str(tiny_model), "--good", str(tmp_path / "empty")])
+    for flag in ("--good", "--add-good"):  # refused before any calibration runs
+        with pytest.raises(SystemExit, match="no images"):
+            main(["calibrate", str(tiny_model), flag, str(tmp_path / "empty")])
 
 
 def test_calibrate_add_good_keeps_the_calibration_and_adds_the_photos(tiny_model, tiny_class,
