@@ -3,7 +3,8 @@
 each condition: the drift the exposure fit finds at the first pose, and the pose errors of
 the first refinement and of a second one on the exposure-corrected photo (what detection does
 when the drift is above ``DetectConfig.rerefine_drift``), with the loss of each on the
-corrected photo. Writes one record per query.
+corrected photo, and the errors of a second refinement at the working size only (the
+last two levels). Writes one record per query.
 
     python bench/issue17_rerefine_drift.py MODEL DATA nerf-val|nerf-test|mad LIMIT OUT.json plain,bright0.8,...
 
@@ -12,6 +13,7 @@ Conditions: ``plain``, ``bright0.8`` / ``bright1.2`` (values times 0.8 / 1.2, cl
 """
 import json
 import sys
+from dataclasses import replace
 
 import torch
 
@@ -36,6 +38,10 @@ if kind.startswith("nerf-"):
     items = subset(load_nerf_test(data, det.working_size, split=kind[5:]), limit)
 else:
     items = subset(load_test_items(data, det.working_size), limit)
+# the variant: the second refinement at the working size only (the last two levels)
+rc = det.config.refine
+polish_cfg = replace(rc, levels=rc.levels[-2:], iterations=rc.iterations[-2:], jacobians=rc.jacobians[-2:],
+                     blur_sigma=rc.blur_sigma[-2:], outlier_from_level=0 if rc.outlier_from_level is not None else None)
 rows = []
 for name in sys.argv[6].split(","):
     for it in items:
@@ -44,10 +50,12 @@ for name in sys.argv[6].split(","):
         c = det.compare(query, first, alpha, None)
         start = det.model.train_views[0].camera.with_pose(first.world_to_cam)
         second = refine(det.cloud, [start], c.query, det.config.refine, det.background)
+        polish = refine(det.cloud, [start], c.query, polish_cfg, det.background)
         truth = it.camera.cam_to_world
+        r2, t2 = pose_errors(polish.cam_to_world, truth)
         (r0, t0), (r1, t1) = pose_errors(first.cam_to_world, truth), pose_errors(second.cam_to_world, truth)
         # the first pose's loss on the corrected photo, as the refinement states its own (unclamped)
         l0 = float(photometric_loss(render(det.cloud, det.pose_camera(first), det.background).image, c.query))
-        rows.append(dict(cond=name, name=it.name, drift=c.exposure.drift, r0=r0, t0=t0, r1=r1, t1=t1, l0=l0, l1=second.loss))
-        print(f"{name} {it.name}: drift {c.exposure.drift:.3f}, rotation {r0:.4f} -> {r1:.4f}, translation {t0:.4f} -> {t1:.4f}, loss {l0:.5f} -> {second.loss:.5f}", flush=True)
+        rows.append(dict(cond=name, name=it.name, drift=c.exposure.drift, r0=r0, t0=t0, r1=r1, t1=t1, l0=l0, l1=second.loss, r2=r2, t2=t2))
+        print(f"{name} {it.name}: drift {c.exposure.drift:.3f}, rotation {r0:.4f} -> {r1:.4f}, translation {t0:.4f} -> {t1:.4f}, loss {l0:.5f} -> {second.loss:.5f}; at the working size only {r2:.4f} / {t2:.4f}", flush=True)
 json.dump(rows, open(out, "w"))
