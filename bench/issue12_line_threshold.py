@@ -30,7 +30,7 @@ def verdicts(rows, thr):
     return 2 * tp / (2 * tp + fp + fn) if tp else 0.0, fp / max(fp + tn, 1), tp / max(tp + fn, 1)
 
 
-VARIANTS = [("held-out only, 5 % (today)", False, 0.05), ("with line photos, 5 %", True, 0.05),
+VARIANTS = [("held-out only, 5 % (today)", False, 0.05), ("held-out only, none", False, 0.0), ("with line photos, 5 %", True, 0.05),
             ("with line photos, 2 %", True, 0.02), ("with line photos, 1 %", True, 0.01),
             ("with line photos, none", True, 0.0)]
 
