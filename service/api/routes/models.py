@@ -345,8 +345,12 @@ async def add_good_photo(model_id: str, request: Request, registry: RegistryDep,
                responses=responses(404, 409, 422), response_class=Response)
 async def delete_good_photos(model_id: str, registry: RegistryDep) -> Response:
     entry = registry.get(model_id)
-    if not (entry.metadata.get("calibration") or {}).get("line_scores"):
-        raise NotFound(f"model {model_id} has no good photos from the line",
-                       kind="good-photos-not-found")
-    await asyncio.to_thread(registry.update_calibration, entry, without_good_scores)
+
+    def forget(cal: dict) -> dict:  # decided on model.json as read under the lock: another
+        if not cal.get("line_scores"):  # replica may have added photos a moment ago
+            raise NotFound(f"model {model_id} has no good photos from the line",
+                           kind="good-photos-not-found")
+        return without_good_scores(cal)
+
+    await asyncio.to_thread(registry.update_calibration, entry, forget)
     return Response(status_code=204)
