@@ -6,7 +6,10 @@ when the drift is above ``DetectConfig.rerefine_drift``), with the loss of each 
 corrected photo, and the errors of a second refinement at the working size only (the
 last two levels). Writes one record per query.
 
-    python bench/issue17_rerefine_drift.py MODEL DATA nerf-val|nerf-test|mad LIMIT OUT.json plain,bright0.8,...
+    python bench/issue17_rerefine_drift.py MODEL DATA nerf-val|nerf-test|mad LIMIT OUT.json plain,bright0.8,... [polish]
+
+(the working-size-only refinement runs only with ``polish``). The first pose's loss is also
+given on the photo before the correction: the share of it the correction explains.
 
 Conditions: ``plain``, ``bright0.8`` / ``bright1.2`` (values times 0.8 / 1.2, clipped),
 ``gamma0.8`` / ``gamma1.2`` (values to the power 0.8 / 1.2).
@@ -50,12 +53,15 @@ for name in sys.argv[6].split(","):
         c = det.compare(query, first, alpha, None)
         start = det.model.train_views[0].camera.with_pose(first.world_to_cam)
         second = refine(det.cloud, [start], c.query, det.config.refine, det.background)
-        polish = refine(det.cloud, [start], c.query, polish_cfg, det.background)
+        polish = refine(det.cloud, [start], c.query, polish_cfg, det.background) if "polish" in sys.argv[7:] else second
         truth = it.camera.cam_to_world
         r2, t2 = pose_errors(polish.cam_to_world, truth)
         (r0, t0), (r1, t1) = pose_errors(first.cam_to_world, truth), pose_errors(second.cam_to_world, truth)
         # the first pose's loss on the corrected photo, as the refinement states its own (unclamped)
-        l0 = float(photometric_loss(render(det.cloud, det.pose_camera(first), det.background).image, c.query))
-        rows.append(dict(cond=name, name=it.name, drift=c.exposure.drift, r0=r0, t0=t0, r1=r1, t1=t1, l0=l0, l1=second.loss, r2=r2, t2=t2))
-        print(f"{name} {it.name}: drift {c.exposure.drift:.3f}, rotation {r0:.4f} -> {r1:.4f}, translation {t0:.4f} -> {t1:.4f}, loss {l0:.5f} -> {second.loss:.5f}; at the working size only {r2:.4f} / {t2:.4f}", flush=True)
+        shown = render(det.cloud, det.pose_camera(first), det.background).image
+        l0 = float(photometric_loss(shown, c.query))
+        # ... and on the photo before the correction: how much of the loss the correction explains
+        lu = float(photometric_loss(shown, query))
+        rows.append(dict(cond=name, name=it.name, drift=c.exposure.drift, r0=r0, t0=t0, r1=r1, t1=t1, lu=lu, l0=l0, l1=second.loss, r2=r2, t2=t2))
+        print(f"{name} {it.name}: drift {c.exposure.drift:.3f}, rotation {r0:.4f} -> {r1:.4f}, translation {t0:.4f} -> {t1:.4f}, first pose's loss uncorrected {lu:.5f} corrected {l0:.5f} ({1 - l0 / lu:.1%} explained), second {second.loss:.5f}; at the working size only {r2:.4f} / {t2:.4f}", flush=True)
 json.dump(rows, open(out, "w"))

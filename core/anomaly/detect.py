@@ -30,7 +30,7 @@ from ..io.images import decode_image, resize_image
 from ..io.model_dir import ProductModel
 from ..pose import CoarseConfig, CoarseSearch, PoseResult, RefineConfig, refine
 from ..splat.raster import render
-from .exposure import Exposure, correct, fit_exposure, part_pixels
+from .exposure import Exposure, correct, correction_fits_better, fit_exposure, part_pixels
 from .features import FeatureExtractor
 from .normal_error import NormalErrorField
 from .score import FEATURE_DISTANCES, combine_terms, error_terms, resize_map
@@ -49,8 +49,9 @@ class DetectConfig:
     # one its thresholds were derived with, and a calibrated detector uses that one
     feature_distance: str = "cosine"
     min_side: int = 16  # smaller query images are rejected
-    # an exposure drift (core.anomaly.exposure.Exposure.drift) above this: the pose is refined
-    # again on the corrected query (a darker part pulls the photometric fit off the pose)
+    # an exposure drift (core.anomaly.exposure.Exposure.drift) above this, where the correction
+    # also lowers the photometric loss at the pose found: the pose is refined again on the
+    # corrected query (a darker part pulls the photometric fit off the pose)
     rerefine_drift: float = 0.04
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
@@ -289,13 +290,16 @@ class Detector:
                raw: Tensor | None = None) -> tuple[PoseResult, Comparison, dict[str, float]]:
         """Pose of ``query`` (working size, the part on white) and its comparison with the
         render there (``raw``: see :meth:`compare`). When the query's exposure drifted
-        (``rerefine_drift``) or its background was taken away (``raw`` given: the isolated
-        part may have holes where it looks like the station), the pose is refined once more
-        on the compared query, from the pose found."""
+        (above ``rerefine_drift``, and the correction fits the render better: a drift read
+        off a synthetic render's shading, with no lighting change, does not, and refining on
+        it moved lego's poses off; docs/RESULTS.md) or its background was taken away (``raw`` given:
+        the isolated part may have holes where it looks like the station), the pose is
+        refined once more on the compared query, from the pose found."""
         pose, timings = self.estimate_pose(query)
         t0 = time.perf_counter()
         c = self.compare(query, pose, query_alpha, raw)
-        if raw is not None or c.exposure.drift > self.config.rerefine_drift:
+        if raw is not None or (c.exposure.drift > self.config.rerefine_drift
+                               and correction_fits_better(query, c.query, c.rendered)):
             t1 = time.perf_counter()
             start = self.model.train_views[0].camera.with_pose(pose.world_to_cam)
             again = refine(self.cloud, [start], c.query, self.config.refine, self.background)

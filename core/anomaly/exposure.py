@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from ..io.foreground import fit_affine
+from ..splat.loss import photometric_loss
 
 MIN_PIXELS = 64  # fewer shared part pixels: no correction
 MAX_GAIN_CHANGE = 0.5  # |gain - 1| beyond this is not a lighting drift: no correction
@@ -85,3 +86,14 @@ def correct(query: Tensor, exposure: Exposure, part: Tensor) -> Tensor:
     colour = (query - (1 - a)) / a.clamp_min(0.05)
     fixed = ((colour - o) / g.clamp_min(1e-3)).clamp(0, 1)
     return torch.where(solid, a * fixed + (1 - a), query)
+
+
+@torch.no_grad()
+def correction_fits_better(query: Tensor, corrected: Tensor, rendered: Tensor) -> bool:
+    """Whether ``corrected`` (``query`` after :func:`correct`, ``[3, H, W]`` both) is closer
+    to ``rendered [3, H, W]`` than ``query`` is, by the pose refinement's photometric loss.
+    A real change of lighting or exposure passes by far (tuning class 01 under +-20 %
+    brightness or gamma: the correction removes 15-84 % of the loss); a drift the fit reads
+    off a render's shading with no change of lighting makes the loss worse (lego val: -3 %,
+    tuning class 01: -23 %)."""
+    return bool(photometric_loss(rendered, corrected) < photometric_loss(rendered, query))

@@ -78,6 +78,7 @@ def test_a_global_exposure_change_does_not_flip_a_good_part(tiny_model, good_ite
         if before.label == "normal":
             assert after.label != "anomalous", (it.name, before.score, after.score)
         assert after.exposure.significant
+        assert "rerefine" in after.timings  # the correction fits better: the pose is refined again
         # the fitted gain follows the change (clipping at white pulls 1.2 down)
         assert abs(float(after.exposure.gain.mean()) - gain) < 0.12
     stained = det.detect((_stain(good_items[0].image) * gain).clamp(0, 1))

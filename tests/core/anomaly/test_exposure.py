@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from core.anomaly.exposure import correct, fit_exposure
+from core.anomaly.exposure import correct, correction_fits_better, fit_exposure
 
 
 def test_a_global_change_is_fitted_despite_a_defect_and_removed():
@@ -41,3 +41,15 @@ def test_the_drift_is_the_change_of_the_colours_the_part_shows():
     assert e.drift < 0.02
     darker = fit_exposure(0.8 * render, render, torch.ones(30, 30, dtype=torch.bool))
     assert darker.drift == pytest.approx(0.2 * 0.75, abs=0.01)  # a real 20 % change
+
+
+def test_a_real_change_fits_better_once_corrected_and_a_wrong_correction_does_not():
+    """The second pose refinement runs only where the correction fits the render better."""
+    g = torch.Generator().manual_seed(2)
+    render = 0.2 + 0.6 * torch.rand(3, 40, 40, generator=g)
+    part = torch.ones(40, 40)
+    darker = 0.8 * render
+    e = fit_exposure(darker, render, part.bool())
+    assert correction_fits_better(darker, correct(darker, e, part), render)
+    # the same correction applied to a photo whose exposure did not change makes it worse
+    assert not correction_fits_better(render, correct(render, e, part), render)
