@@ -16,6 +16,7 @@ from ..io.images import resize_image
 from ..splat.cloud import GaussianCloud
 from ..splat.loss import photometric_loss
 from ..splat.raster import RenderOutput, render
+from ..splat.raster.projection import screen_covariances
 from .config import RefineConfig
 from .results import PoseDiagnostics, PoseResult
 
@@ -43,15 +44,32 @@ class LMState:
     renders_before: int = 0  # renders spent on the query before this level (the budget)
 
 
-def cloud_at_scale(cloud: GaussianCloud, s: float) -> GaussianCloud:
-    """``cloud`` to be rendered at ``s`` (<= 1) times the resolution it was trained at, with
-    the low-pass that makes the render look like the full-size render shrunk the way the
-    query is (:func:`resize_image`, a triangle filter of variance ~1/6 output px^2): in
-    output pixels the trained low-pass scales by ``s^2`` and the filter adds
-    ``(1 - s^2) / 6``. At ``s = 1`` the cloud is unchanged."""
+def cloud_at_scale(cloud: GaussianCloud, s: float, camera: Camera,
+                   viewmat: Tensor | None = None) -> GaussianCloud:
+    """``cloud`` to be rendered by ``camera`` (at ``viewmat``, default its own pose), at
+    ``s`` (<= 1) times the resolution it was trained at, so that the render looks like the
+    full-size render shrunk the way the query is (:func:`resize_image`, a triangle filter of
+    variance ~1/6 output px^2). In output pixels the trained low-pass scales by ``s^2``; the
+    filter adds ``(1 - s^2) / 6`` to every 2D covariance, and each opacity is scaled by
+    ``sqrt(det(S) / det(S + f I))`` (``S`` the Gaussian's covariance at ``camera`` with the
+    trained low-pass, ``f`` the filter) so that the Gaussian's weight is spread, not grown:
+    a Gaussian convolved with the filter.
+    Without the scaling every Gaussian smaller than an output pixel spreads at full
+    opacity, and a 32 px render of a 200 px model came out darker and thicker than the
+    photo shrunk: DTU's held-out views refined from their true cameras walked 0.07-0.16
+    rad away at the first level (docs/RESULTS.md). The opacities are scaled for that one
+    pose (a level's start; they change slowly with the pose). At ``s = 1`` the cloud is
+    unchanged."""
     if s >= 1:
         return cloud
-    return replace(cloud, low_pass=cloud.low_pass * s * s + (1 - s * s) / 6)
+    trained, added = cloud.low_pass * s * s, (1 - s * s) / 6
+    a, b, c = screen_covariances(cloud, camera,
+                                 camera.world_to_cam if viewmat is None else viewmat)
+    before = (a + trained) * (c + trained) - b * b
+    after = (a + trained + added) * (c + trained + added) - b * b
+    keep = (before.clamp_min(0) / after.clamp_min(1e-30)).sqrt().clamp(0, 1)
+    opacity = (cloud.opacities * keep).clamp(1e-6, 1 - 1e-6)
+    return replace(cloud, opacity_logits=torch.logit(opacity), low_pass=trained + added)
 
 
 def level_camera(camera: Camera, side: int) -> Camera:
@@ -62,12 +80,14 @@ def level_camera(camera: Camera, side: int) -> Camera:
 class Level:
     """One resolution level: the camera at that size, the blurred query and the per-pixel
     weights of the residual (1, or 0 where :meth:`mask_outliers` found a defect-like
-    blob)."""
+    blob). ``pose``: the world-to-camera the level starts from (default ``camera``'s), at
+    which the shrunk cloud's opacities are set (:func:`cloud_at_scale`)."""
 
-    def __init__(self, cloud, camera: Camera, query: Tensor, side: int, sigma: float, background):
+    def __init__(self, cloud, camera: Camera, query: Tensor, side: int, sigma: float, background,
+                 pose: Tensor | None = None):
         self.background, self.sigma = background, sigma
         self.camera = level_camera(camera, side)
-        self.cloud = cloud_at_scale(cloud, self.camera.width / camera.width)
+        self.cloud = cloud_at_scale(cloud, self.camera.width / camera.width, self.camera, pose)
         q = resize_image(query, self.camera.width, self.camera.height)
         self.target = self._blur(q).reshape(-1)
         self.weight: Tensor | None = None  # [P] or None (all ones)
@@ -256,7 +276,8 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
         if iters <= 0:
             return
         side, _, sigma, jac = levels[level_index]
-        level = Level(cloud, c.camera, query, side, sigma, background)
+        level = Level(cloud, c.camera, query, side, sigma, background,
+                      c.camera.world_to_cam @ c.T)
         mask = (config.outlier_from_level is not None
                 and level_index >= config.outlier_from_level)
         c.state.renders_before = renders

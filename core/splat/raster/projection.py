@@ -51,6 +51,20 @@ def project(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> Projected:
     return Projected(means2d, conics_t.T, cov_t.T, depths, radii)
 
 
+@torch.no_grad()
+def screen_covariances(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> Tensor:
+    """``[3, N]``: each Gaussian's 2D covariance ``(a, b, c)`` of ``[[a, b], [b, c]]`` in
+    pixels^2, without the cloud's low-pass; zeros for the culled ones. No gradient."""
+    intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
+            int(camera.width), int(camera.height))
+    conics = _project_forward(cloud.means, cloud.log_scales, cloud.quats,
+                              viewmat.to(cloud.means), intr, 0.0)[1]
+    ca, cb, cc = conics
+    det = ca * cc - cb * cb
+    inv = torch.where(det > 0, det, torch.ones_like(det)).reciprocal() * (det > 0)
+    return torch.stack([cc * inv, -cb * inv, ca * inv])
+
+
 def _fov_limits(intr):
     """Bounds of x/z and y/z in the Jacobian: 1.3 x the half field of view, in gsplat's
     form (equal to 3DGS's for a centred principal point)."""

@@ -8,7 +8,8 @@ from core.anomaly import Detector
 from core.geometry import Camera
 from core.geometry.se3 import pose_errors, se3_exp
 from core.pose import RefineConfig, refine
-from core.pose.lm import Level
+from core.io.images import resize_image
+from core.pose.lm import Level, cloud_at_scale
 from core.splat import GaussianCloud, render
 
 
@@ -18,6 +19,25 @@ def blob_scene(n=1500, seed=0):
     pts[:, 0] *= 1.6  # not symmetric: the pose is determined
     pts[:, 2] += 0.3 * (pts[:, 0] > 0).float()
     return GaussianCloud.from_points(pts, torch.rand(n, 3, generator=g), 0.05, opacity=0.8)
+
+
+def test_a_shrunk_level_renders_like_the_full_render_shrunk():
+    """Gaussians smaller than a coarse level's pixel are spread by the filter, not grown: at
+    a quarter of the size the render matches the full-size render shrunk as the query is
+    (without the opacity scaling, a real photo's model rendered too dark and thick there)."""
+    g = torch.Generator().manual_seed(4)
+    pts = torch.randn(3000, 3, generator=g) * 0.4
+    cloud = GaussianCloud.from_points(pts, torch.rand(3000, 3, generator=g), 0.006, opacity=0.6)
+    full = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 128, 128)
+    small = full.scaled(32, 32)
+    with torch.no_grad():
+        shrunk = resize_image(render(cloud, full).image, 32, 32)
+        spread = render(cloud_at_scale(cloud, 0.25, small), small).image
+        grown = render(replace(cloud, low_pass=cloud_at_scale(cloud, 0.25, small).low_pass),
+                       small).image
+    err, naive = float((spread - shrunk).abs().mean()), float((grown - shrunk).abs().mean())
+    assert err < 0.5 * naive and err < 0.02, (err, naive)
+    assert cloud_at_scale(cloud, 1.0, full) is cloud
 
 
 @pytest.mark.parametrize("jacobians", [("flow", "fd"), ("flow", "flow"), ("fd", "fd")])
