@@ -7,8 +7,8 @@ import torch
 from core.anomaly import Detector
 from core.geometry import Camera
 from core.geometry.se3 import pose_errors, se3_exp
-from core.pose import RefineConfig, refine
 from core.io.images import resize_image
+from core.pose import RefineConfig, refine
 from core.pose.lm import Level, cloud_at_scale
 from core.splat import GaussianCloud, render
 
