@@ -63,12 +63,12 @@ def cloud_at_scale(cloud: GaussianCloud, s: float, camera: Camera,
     if s >= 1:
         return cloud
     trained, added = cloud.low_pass * s * s, (1 - s * s) / 6
-    a, b, c = screen_covariances(cloud, camera,
-                                 camera.world_to_cam if viewmat is None else viewmat)
-    before = (a + trained) * (c + trained) - b * b
-    after = (a + trained + added) * (c + trained + added) - b * b
-    keep = (before.clamp_min(0) / after.clamp_min(1e-30)).sqrt().clamp(0, 1)
-    opacity = (cloud.opacities * keep).clamp(1e-6, 1 - 1e-6)
+    a, b, c, ok = screen_covariances(cloud, camera,
+                                     camera.world_to_cam if viewmat is None else viewmat, trained)
+    before = a * c - b * b
+    after = (a + added) * (c + added) - b * b
+    keep = torch.where(ok, (before / after).clamp(0, 1).sqrt(), torch.ones_like(a))
+    opacity = (cloud.opacities * keep.to(cloud.opacities)).clamp(1e-6, 1 - 1e-6)
     return replace(cloud, opacity_logits=torch.logit(opacity), low_pass=trained + added)
 
 

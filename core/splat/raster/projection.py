@@ -52,17 +52,23 @@ def project(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> Projected:
 
 
 @torch.no_grad()
-def screen_covariances(cloud: GaussianCloud, camera: Camera, viewmat: Tensor) -> Tensor:
-    """``[3, N]``: each Gaussian's 2D covariance ``(a, b, c)`` of ``[[a, b], [b, c]]`` in
-    pixels^2, without the cloud's low-pass; zeros for the culled ones. No gradient."""
+def screen_covariances(cloud: GaussianCloud, camera: Camera, viewmat: Tensor,
+                       low_pass: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Each Gaussian's 2D covariance ``[[a, b], [b, c]]`` in pixels^2 with ``low_pass``
+    added to its diagonal, in float64 (a flat Gaussian's determinant cancels in float32):
+    ``(a, b, c, ok)``, all ``[N]``, ``ok`` False where the projection culls it (behind the
+    near plane). No gradient."""
     intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
             int(camera.width), int(camera.height))
-    conics = _project_forward(cloud.means, cloud.log_scales, cloud.quats,
-                              viewmat.to(cloud.means), intr, 0.0)[1]
-    ca, cb, cc = conics
-    det = ca * cc - cb * cb
-    inv = torch.where(det > 0, det, torch.ones_like(det)).reciprocal() * (det > 0)
-    return torch.stack([cc * inv, -cb * inv, ca * inv])
+    d = torch.float64
+    _, conics, _, diag, _, saved = _project_forward(
+        cloud.means.to(d), cloud.log_scales.to(d), cloud.quats.to(d), viewmat.to(d), intr,
+        float(low_pass))
+    ok = saved[10]  # in front of the near plane, with a positive determinant
+    qa, qb = conics[0], conics[1]
+    a, c = diag[0], diag[1]
+    b = torch.where(ok, -qb * c / torch.where(ok, qa, torch.ones_like(qa)), torch.zeros_like(qa))
+    return a, b, c, ok
 
 
 def _fov_limits(intr):
