@@ -61,11 +61,11 @@ def screen_covariances(cloud: GaussianCloud, camera: Camera, viewmat: Tensor,
     intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
             int(camera.width), int(camera.height))
     d = torch.float64
-    _, conics, _, diag, _, saved = _project_forward(
+    _, conics, _, diag, _, _ = _project_forward(
         cloud.means.to(d), cloud.log_scales.to(d), cloud.quats.to(d), viewmat.to(d), intr,
         float(low_pass))
-    ok = saved[10]  # in front of the near plane, with a positive determinant
     qa, qb = conics[0], conics[1]
+    ok = qa > 0  # the projection zeroes the conic of a culled Gaussian; c / det otherwise
     a, c = diag[0], diag[1]
     b = torch.where(ok, -qb * c / torch.where(ok, qa, torch.ones_like(qa)), torch.zeros_like(qa))
     return a, b, c, ok
