@@ -4,7 +4,8 @@ same queries. A variant is ``name:key=value,...`` with keys ``k`` (retrieval can
 confirmed, CoarseConfig.top_k), ``h`` (hypotheses), ``fin`` (RefineConfig.finalists),
 ``screen`` (RefineConfig.screen_iterations), ``ofl`` (RefineConfig.outlier_from_level),
 ``levels``, ``its``, ``blur``, ``jac`` (RefineConfig's per-level tuples, ``/``-separated), ``tol``
-(RefineConfig.tolerance), ``mindec`` (RefineConfig.min_decrease). ``SPLIT=val`` in the
+(RefineConfig.tolerance), ``mindec`` (RefineConfig.min_decrease), ``rob`` (RefineConfig.robust_scale), ``robl``
+(RefineConfig.robust_from_level). ``SPLIT=val`` in the
 environment takes a NeRF scene's val split instead of its test split (choices on val,
 figures on test).
 
@@ -27,10 +28,11 @@ torch.set_num_threads(2)
 model, data, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
 base = DetectConfig()
 coarse_keys = {"k": "top_k", "h": "hypotheses"}
-refine_keys = {"fin": "finalists", "screen": "screen_iterations", "ofl": "outlier_from_level"}
+refine_keys = {"fin": "finalists", "screen": "screen_iterations", "ofl": "outlier_from_level",
+               "robl": "robust_from_level"}
 tuple_keys = {"levels": ("levels", int), "its": ("iterations", int),
               "blur": ("blur_sigma", float), "jac": ("jacobians", str)}
-float_keys = {"tol": "tolerance", "mindec": "min_decrease"}
+float_keys = {"tol": "tolerance", "mindec": "min_decrease", "rob": "robust_scale"}
 split = os.environ.get("SPLIT")
 for spec in sys.argv[4:] or ["default"]:
     name, _, body = spec.partition(":")

@@ -29,6 +29,12 @@ class RefineConfig:
     outlier_from_level: int | None = 2
     outlier_threshold: float = 0.2
     outlier_width: int = 3
+    # from level robust_from_level on (after the screening), the residual is weighed by the
+    # Cauchy loss of this scale (intensity of the blurred images; None: plain squares), so
+    # that a defect the blob mask misses (a missing part at the coarse levels, a faint
+    # stain) pulls the pose less (docs/RESULTS.md, tenth session)
+    robust_scale: float | None = 0.1
+    robust_from_level: int = 1
     fd_step: float = 1e-3  # finite-difference step (radians / scene units)
     damping: float = 1e-3
     tolerance: float = 1e-5  # stop a level when the step is below this

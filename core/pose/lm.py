@@ -172,6 +172,21 @@ class Level:
         return jac if self.weight is None else jac * self.weight[:, None]
 
 
+def robust_cost(r: Tensor, scale: float | None) -> float:
+    """Mean of ``r ** 2`` (``scale`` None) or of the Cauchy loss
+    ``scale ** 2 * log(1 + (r / scale) ** 2)``, which is ``r ** 2`` for small residuals and
+    grows only logarithmically for large ones (a defect's pixels pull less); ``r [P]``."""
+    if scale is None:
+        return float(r.pow(2).mean())
+    return float((scale ** 2 * torch.log1p((r.double() / scale) ** 2)).mean())
+
+
+def irls_weights(r: Tensor, scale: float) -> Tensor:
+    """Per-residual weights ``[P]`` of the Cauchy loss's Gauss-Newton step:
+    ``1 / (1 + (r / scale) ** 2)``."""
+    return 1.0 / (1.0 + (r / scale) ** 2)
+
+
 @torch.no_grad()
 def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, max_iter: int,
                    state: LMState, jacobian: str, mask_outliers: bool = False
@@ -193,7 +208,8 @@ def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, ma
         if level.weight is not None:
             r = r * level.weight
     J = level.flow_jacobian(out, w2c) if flow else None
-    cost = float(r.pow(2).mean())
+    scale = config.robust_scale
+    cost = robust_cost(r, scale)
     eye6 = torch.eye(6, dtype=torch.float64, device=r.device)
     h = config.fd_step
     converged = False
@@ -205,16 +221,19 @@ def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, ma
         if J is None:
             J = torch.stack([(level.residual(w2c @ se3_exp(h * eye6[k].to(T.dtype)) @ T) - r) / h
                              for k in range(6)], 1)  # [P, 6]
-        Jd = J.double()
-        JtJ = Jd.T @ Jd
-        Jtr = Jd.T @ r.double()
+        Jd, rd = J.double(), r.double()
+        if scale is not None:  # IRLS: the Cauchy weights at the current residual
+            w = irls_weights(rd, scale)
+            JtJ, Jtr = Jd.T @ (Jd * w[:, None]), Jd.T @ (w * rd)
+        else:
+            JtJ, Jtr = Jd.T @ Jd, Jd.T @ rd
         improved = False
         for _ in range(config.max_trials):  # raise the damping until a step lowers the cost
             A = JtJ + lam * torch.diag(JtJ.diagonal().clamp_min(1e-12))
             delta = -torch.linalg.solve(A, Jtr)
             T_new = se3_exp(delta.to(T.dtype)) @ T
             r_new, out_new = level.evaluate(w2c @ T_new)
-            cost_new = float(r_new.pow(2).mean())
+            cost_new = robust_cost(r_new, scale)
             if cost_new < cost:
                 improved = True
                 lam = max(lam / 3, 1e-7)
@@ -281,8 +300,10 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
         mask = (config.outlier_from_level is not None
                 and level_index >= config.outlier_from_level)
         c.state.renders_before = renders
+        robust = level_index >= config.robust_from_level
         c.T, c.cost, c.converged, share = lm_iterations(
-            level, c.camera.world_to_cam, c.T, config, iters, c.state, jac, mask)
+            level, c.camera.world_to_cam, c.T,
+            config if robust else replace(config, robust_scale=None), iters, c.state, jac, mask)
         masked.append(share)
         renders += level.renders
 

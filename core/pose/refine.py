@@ -27,7 +27,12 @@ Methods:
   32 px alone, a pose turned by 60-90 deg can fit a near-symmetric object better than the
   right one). From ``outlier_from_level`` on (the working size), each level first leaves
   out the blobs where the render and the query disagree (:meth:`core.pose.lm.Level.mask_outliers`): a
-  missing brick or a burr would otherwise pull the pose towards hiding it.
+  missing brick or a burr would otherwise pull the pose towards hiding it. From
+  ``robust_from_level`` on (after the screening, so that the hypotheses are ranked on the
+  plain squares), the squares are replaced by the Cauchy loss
+  ``c^2 log(1 + (r / c)^2)``, ``c = robust_scale``, minimised by iteratively reweighted
+  least squares: the coarse levels have no mask, and there a missing part or a faint
+  stain pulled near-symmetric parts 0.03-0.3 rad off their true pose.
 
 Every render is counted (``PoseResult.renders``).
 """

@@ -9,7 +9,7 @@ from core.geometry import Camera
 from core.geometry.se3 import pose_errors, se3_exp
 from core.io.images import resize_image
 from core.pose import RefineConfig, refine
-from core.pose.lm import Level, cloud_at_scale
+from core.pose.lm import Level, cloud_at_scale, irls_weights, robust_cost
 from core.splat import GaussianCloud, render
 
 
@@ -86,6 +86,8 @@ def test_lm_picks_the_better_hypothesis():
                                                          blur_sigma=(1.0, 0.5),
                                                          jacobians=("flow", "fd")))
     assert res.hypothesis == 1
+    # the screening ranks on plain squares, the levels after it on the Cauchy loss
+    assert set(scales) == {(16, None), (32, 0.1), (48, 0.1)}
     # the other start (90 deg round) screened worse: a positive margin to that basin
     assert res.diagnostics.basin_margin is not None and res.diagnostics.basin_margin > 0
     alone = refine(cloud, [good], query, RefineConfig(levels=(16, 32), iterations=(6, 3),
@@ -187,11 +189,12 @@ def test_finalists_are_chosen_at_the_second_level(monkeypatch):
 
     # cost per (level side, start index): start 2 screens best but is wrong at 32 px
     costs = {16: [0.3, 0.2, 0.1, 0.4], 32: [0.9, 0.5, 0.8, 0.0]}
-    calls = []
+    calls, scales = [], []
 
     def fake(level, w2c, T, config, max_iter, state, jacobian, mask_outliers=False):
         i = int(w2c[0, 3].item())  # the start's index, planted in its translation
         calls.append((level.camera.width, i))
+        scales.append((level.camera.width, config.robust_scale))
         return T, costs.get(level.camera.width, [0.0] * 4)[i], True, 0.0
 
     monkeypatch.setattr(refine_module, "lm_iterations", fake)
@@ -210,6 +213,8 @@ def test_finalists_are_chosen_at_the_second_level(monkeypatch):
     # screening of all four, then the two lowest (2, then 1) at 32 px, then 1 goes on
     assert calls == [(16, 0), (16, 1), (16, 2), (16, 3), (32, 2), (32, 1), (48, 1)]
     assert res.hypothesis == 1
+    # the screening ranks on plain squares, the levels after it on the Cauchy loss
+    assert set(scales) == {(16, None), (32, 0.1), (48, 0.1)}
     one = refine(cloud, starts, torch.ones(3, 48, 48), replace(config, finalists=1))
     assert one.hypothesis == 2  # the screening's choice when there is no second round
 
@@ -244,7 +249,8 @@ def test_masking_a_defect_keeps_the_pose():
         query = render(cloud, start.with_pose(truth)).image.clone()
     query[:, 16:26, 14:24] = torch.tensor([0.05, 0.05, 0.4])[:, None, None]
     config = RefineConfig(levels=(24, 48, 48), iterations=(8, 8, 4), blur_sigma=(1.0, 0.5, 0.0),
-                          jacobians=("flow", "fd", "fd"), outlier_from_level=1)
+                          jacobians=("flow", "fd", "fd"), outlier_from_level=1,
+                          robust_scale=None)
     masked = refine(cloud, [start], query, config)
     plain = refine(cloud, [start], query, replace(config, outlier_from_level=None))
     err_masked = pose_errors(masked.cam_to_world, torch.linalg.inv(truth))
@@ -252,6 +258,35 @@ def test_masking_a_defect_keeps_the_pose():
     assert masked.diagnostics.masked_share > 0.03
     assert err_masked[0] < 2e-3 and err_masked[1] < 1e-2, err_masked
     assert err_plain[1] > 2 * err_masked[1], (err_plain, err_masked)
+
+
+def test_the_cauchy_residual_keeps_the_pose_where_a_defect_pulls_the_squared_one():
+    """The same painted defect without any mask: the squared residual follows the blob, the
+    Cauchy residual (IRLS) counts its pixels only logarithmically and stays at the truth."""
+    cloud = blob_scene()
+    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    truth = se3_exp(torch.tensor([0.02, -0.01, 0.02, 0.03, -0.02, 0.02])) @ start.world_to_cam
+    with torch.no_grad():
+        query = render(cloud, start.with_pose(truth)).image.clone()
+    query[:, 16:26, 14:24] = torch.tensor([0.05, 0.05, 0.4])[:, None, None]
+    config = RefineConfig(levels=(24, 48, 48), iterations=(8, 8, 4), blur_sigma=(1.0, 0.5, 0.0),
+                          jacobians=("flow", "fd", "fd"), outlier_from_level=None,
+                          robust_scale=None)
+    robust = refine(cloud, [start], query,
+                    replace(config, robust_scale=0.1, robust_from_level=0))
+    plain = refine(cloud, [start], query, config)
+    err_robust = pose_errors(robust.cam_to_world, torch.linalg.inv(truth))
+    err_plain = pose_errors(plain.cam_to_world, torch.linalg.inv(truth))
+    assert err_robust[0] < 3e-3 and err_robust[1] < 1.5e-2, err_robust
+    assert err_plain[1] > 2 * err_robust[1], (err_plain, err_robust)
+
+
+def test_the_cauchy_cost_is_the_squared_one_for_small_residuals():
+    r = torch.tensor([1e-3, -2e-3, 5e-3])
+    assert robust_cost(r, 0.1) == pytest.approx(robust_cost(r, None), rel=3e-3)
+    big = torch.tensor([1.0])
+    assert robust_cost(big, 0.1) < 0.1 * robust_cost(big, None)
+    assert irls_weights(torch.tensor([0.0, 0.1]), 0.1).tolist() == pytest.approx([1.0, 0.5])
 
 
 def test_a_wrong_top_retrieval_on_a_near_symmetric_part_keeps_the_right_basin():
