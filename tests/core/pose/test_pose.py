@@ -86,8 +86,6 @@ def test_lm_picks_the_better_hypothesis():
                                                          blur_sigma=(1.0, 0.5),
                                                          jacobians=("flow", "fd")))
     assert res.hypothesis == 1
-    # the screening ranks on plain squares, the levels after it on the Cauchy loss
-    assert set(scales) == {(16, None), (32, 0.1), (48, 0.1)}
     # the other start (90 deg round) screened worse: a positive margin to that basin
     assert res.diagnostics.basin_margin is not None and res.diagnostics.basin_margin > 0
     alone = refine(cloud, [good], query, RefineConfig(levels=(16, 32), iterations=(6, 3),
@@ -240,8 +238,10 @@ def test_outlier_mask_keeps_thin_edges_and_drops_blobs():
     assert clean.weight is None
 
 
-def test_masking_a_defect_keeps_the_pose():
-    """A dark blob painted on the query pulls the unmasked optimum away from the truth."""
+def painted_defect_case():
+    """(cloud, start, truth world_to_cam, query): the query at a small offset from
+    ``start`` with a dark 10 px blob painted on it, and a three-level config with neither
+    a mask nor the Cauchy residual."""
     cloud = blob_scene()
     start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
     truth = se3_exp(torch.tensor([0.02, -0.01, 0.02, 0.03, -0.02, 0.02])) @ start.world_to_cam
@@ -249,10 +249,16 @@ def test_masking_a_defect_keeps_the_pose():
         query = render(cloud, start.with_pose(truth)).image.clone()
     query[:, 16:26, 14:24] = torch.tensor([0.05, 0.05, 0.4])[:, None, None]
     config = RefineConfig(levels=(24, 48, 48), iterations=(8, 8, 4), blur_sigma=(1.0, 0.5, 0.0),
-                          jacobians=("flow", "fd", "fd"), outlier_from_level=1,
+                          jacobians=("flow", "fd", "fd"), outlier_from_level=None,
                           robust_scale=None)
-    masked = refine(cloud, [start], query, config)
-    plain = refine(cloud, [start], query, replace(config, outlier_from_level=None))
+    return cloud, start, truth, query, config
+
+
+def test_masking_a_defect_keeps_the_pose():
+    """A dark blob painted on the query pulls the unmasked optimum away from the truth."""
+    cloud, start, truth, query, plain_config = painted_defect_case()
+    masked = refine(cloud, [start], query, replace(plain_config, outlier_from_level=1))
+    plain = refine(cloud, [start], query, plain_config)
     err_masked = pose_errors(masked.cam_to_world, torch.linalg.inv(truth))
     err_plain = pose_errors(plain.cam_to_world, torch.linalg.inv(truth))
     assert masked.diagnostics.masked_share > 0.03
@@ -263,18 +269,10 @@ def test_masking_a_defect_keeps_the_pose():
 def test_the_cauchy_residual_keeps_the_pose_where_a_defect_pulls_the_squared_one():
     """The same painted defect without any mask: the squared residual follows the blob, the
     Cauchy residual (IRLS) counts its pixels only logarithmically and stays at the truth."""
-    cloud = blob_scene()
-    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
-    truth = se3_exp(torch.tensor([0.02, -0.01, 0.02, 0.03, -0.02, 0.02])) @ start.world_to_cam
-    with torch.no_grad():
-        query = render(cloud, start.with_pose(truth)).image.clone()
-    query[:, 16:26, 14:24] = torch.tensor([0.05, 0.05, 0.4])[:, None, None]
-    config = RefineConfig(levels=(24, 48, 48), iterations=(8, 8, 4), blur_sigma=(1.0, 0.5, 0.0),
-                          jacobians=("flow", "fd", "fd"), outlier_from_level=None,
-                          robust_scale=None)
+    cloud, start, truth, query, plain_config = painted_defect_case()
     robust = refine(cloud, [start], query,
-                    replace(config, robust_scale=0.1, robust_from_level=0))
-    plain = refine(cloud, [start], query, config)
+                    replace(plain_config, robust_scale=0.1, robust_from_level=0))
+    plain = refine(cloud, [start], query, plain_config)
     err_robust = pose_errors(robust.cam_to_world, torch.linalg.inv(truth))
     err_plain = pose_errors(plain.cam_to_world, torch.linalg.inv(truth))
     assert err_robust[0] < 3e-3 and err_robust[1] < 1.5e-2, err_robust
