@@ -54,6 +54,8 @@ class RefineConfig:
         if self.outlier_width < 1 or self.outlier_width % 2 == 0 or not self.outlier_threshold > 0:
             raise ValueError("outlier_width must be odd and positive and outlier_threshold "
                              f"positive, got {self.outlier_width} and {self.outlier_threshold}")
+        if self.robust_scale is not None and not self.robust_scale > 0:
+            raise ValueError(f"robust_scale must be positive or None, got {self.robust_scale}")
         if not (len(self.levels) == len(self.iterations) == len(self.blur_sigma)
                 == len(self.jacobians)):
             raise ValueError("levels, iterations, blur_sigma and jacobians need one entry per "

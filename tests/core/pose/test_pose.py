@@ -136,6 +136,9 @@ def test_refine_config_checks_its_levels():
         RefineConfig(finalists=0)
     with pytest.raises(ValueError, match="outlier_width"):
         RefineConfig(outlier_width=4)
+    with pytest.raises(ValueError, match="robust_scale"):
+        RefineConfig(robust_scale=0.0)
+    assert RefineConfig(robust_scale=None).robust_scale is None
 
 
 def test_paper_refinement_reduces_the_loss():
