@@ -242,9 +242,9 @@ def test_outlier_mask_keeps_thin_edges_and_drops_blobs():
 
 
 def painted_defect_case():
-    """(cloud, start, truth world_to_cam, query): the query at a small offset from
-    ``start`` with a dark 10 px blob painted on it, and a three-level config with neither
-    a mask nor the Cauchy residual."""
+    """(cloud, start, truth world_to_cam, query, config): the query at a small offset
+    from ``start`` with a dark 10 px blob painted on it, and a three-level config with
+    neither a mask nor the Cauchy residual."""
     cloud = blob_scene()
     start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
     truth = se3_exp(torch.tensor([0.02, -0.01, 0.02, 0.03, -0.02, 0.02])) @ start.world_to_cam
