@@ -184,7 +184,8 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
             detector, n_maps, n_cams, normal_view, len(views), sure)
     n_scores = [float(m.max()) for m in n_maps]
     cal = {"sensitivity": 0.5, "term_weights": weights,
-           "feature_distance": detector.feature_distance, "views": len(views),
+           "feature_distance": detector.feature_distance, "rgb_shift": detector.rgb_shift,
+           "views": len(views),
            "normals": len(normals), "scores": n_scores, "score_min": min(n_scores),
            "score_max": max(n_scores), "pose_agreement_normal": n_agree}
     detector.model.extras.pop(NORMAL_ERROR, None)

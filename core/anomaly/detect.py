@@ -48,6 +48,10 @@ class DetectConfig:
     # per-layer feature comparison ("cosine" | "l2", core.anomaly.score); a calibration records the
     # one its thresholds were derived with, and a calibrated detector uses that one
     feature_distance: str = "cosine"
+    # the RGB error matched within this many pixels of the score grid (core.anomaly.score.
+    # shift_tolerant_error; 1 of 224 is about half a pixel of a 128 px view); recorded by a
+    # calibration like the feature distance (calibrations from before it: 0)
+    rgb_shift: int = 1
     min_side: int = 16  # smaller query images are rejected
     # an exposure drift (core.anomaly.exposure.Exposure.drift) above this, where the correction
     # also lowers the photometric loss at the pose found: the pose is refined again on the
@@ -59,6 +63,8 @@ class DetectConfig:
         if self.feature_distance not in FEATURE_DISTANCES:
             raise ValueError(f"unknown feature distance {self.feature_distance!r}: "
                              f"one of {FEATURE_DISTANCES}")
+        if self.rgb_shift < 0:
+            raise ValueError(f"rgb_shift must be >= 0, got {self.rgb_shift}")
 
 
 @dataclass
@@ -183,6 +189,7 @@ class Detector:
         # calibrations from before the option existed were made with the paper's l2
         self.feature_distance = (cal.get("feature_distance", "l2") if cal
                                  else self.config.feature_distance)
+        self.rgb_shift = int(cal.get("rgb_shift", 0) if cal else self.config.rgb_shift)
         thr = cal.get("image_threshold") or 1.0
         self.score_spread = float(cal.get("score_spread") or 0.1 * abs(thr))
         # below this pose agreement the answer is "uncertain" (None: never)
@@ -346,7 +353,7 @@ class Detector:
                     else ((1 - query).amax(0) > 0.02).float())
             query = correct(query, exposure, part)
         terms = error_terms(query, rendered, self.extractor, size=self.config.score_size,
-                            feature_distance=self.feature_distance)
+                            feature_distance=self.feature_distance, rgb_shift=self.rgb_shift)
         return Comparison(terms, rendered, alpha, query, exposure)
 
     def pose_camera(self, pose: PoseResult) -> Camera:
@@ -410,7 +417,8 @@ class Detector:
         nearest = self.model.train_views[int(sims.argmax())].image.to(self.device)
         amap = self.combine(error_terms(query, nearest, self.extractor,
                                         size=self.config.score_size,
-                                        feature_distance=self.feature_distance))
+                                        feature_distance=self.feature_distance,
+                                        rgb_shift=self.rgb_shift))
         return float(amap.max()), resize_map(amap, (h, w)).cpu()
 
     def detect_bytes(self, data: bytes) -> DetectionResult:

@@ -14,6 +14,13 @@ form ignores changes of feature magnitude (contrast, the render's slightly softe
 and keeps changes of direction (what is there). Measured on generated classes with the same
 poses, chosen on two classes and checked on two others: image AUROC 0.935 -> 0.975 and
 0.847 -> 0.943, pixel AUROC 0.994 -> 0.995 and 0.985 -> 0.995. The detector uses cosine.
+
+``rgb_shift`` makes the RGB term shift-tolerant (:func:`shift_tolerant_error`): each query
+pixel is compared with the closest render pixel within that many pixels of the grid. At a
+view it never saw, a model draws some of the part's edges half a pixel off; along a long
+edge that line of full-contrast error was the largest value of many good parts' maps. A
+stain, a hole or extra material keeps its error at its core. The detector uses 1 px of the
+224 grid (about half a pixel of a 128 px view; docs/RESULTS.md, 2026-12-20 eleventh session).
 """
 
 from __future__ import annotations
@@ -58,12 +65,34 @@ def gaussian_blur(amap: Tensor, sigma: float) -> Tensor:
 FEATURE_DISTANCES = ("l2", "cosine")
 
 
+def shift_tolerant_error(query: Tensor, render: Tensor, radius: int) -> Tensor:
+    """``min over |d|_inf <= radius`` of ``sum_c (query_c(p) - render_c(p + d))^2``:
+    ``[B, 1, H, W]`` for ``[B, C, H, W]`` inputs (borders replicated). Each query pixel is
+    matched to the best render pixel in its neighbourhood, so a part's edge drawn a pixel
+    off in the render does not count, while a stain, a hole or extra material wider than
+    the neighbourhood keeps its full error at its core. ``radius`` 0: the plain error."""
+    if radius < 0:
+        raise ValueError(f"the shift radius must be >= 0, got {radius}")
+    if radius == 0:
+        return (query - render).square().sum(dim=1, keepdim=True)
+    h, w = query.shape[-2:]
+    padded = F.pad(render, (radius,) * 4, mode="replicate")
+    best = None
+    for dy in range(2 * radius + 1):
+        for dx in range(2 * radius + 1):
+            e = (query - padded[..., dy:dy + h, dx:dx + w]).square().sum(dim=1, keepdim=True)
+            best = e if best is None else torch.minimum(best, e)
+    return best
+
+
 def error_terms(query: Tensor, render: Tensor, extractor: FeatureExtractor, *,
-                size: int = 224, feature_distance: str = "l2") -> Tensor:
+                size: int = 224, feature_distance: str = "l2", rgb_shift: int = 0) -> Tensor:
     """The terms of the map before weighting and blur: ``[B, 1 + L, size, size]`` with the
     squared RGB error summed over channels first, then one squared feature error per
     pyramid layer (summed over channels, bilinearly upsampled to ``size``); with
     ``feature_distance="cosine"`` the features are unit vectors over the channels first.
+    ``rgb_shift``: the RGB error is shift-tolerant by this many pixels of the ``size``
+    grid (:func:`shift_tolerant_error`).
 
     ``query`` and ``render``: ``[3, H, W]`` or ``[B, 3, H, W]`` in [0, 1] (render clamped)."""
     if feature_distance not in FEATURE_DISTANCES:
@@ -80,7 +109,7 @@ def error_terms(query: Tensor, render: Tensor, extractor: FeatureExtractor, *,
     with torch.no_grad():
         q = _resize(q.to(dev, torch.float32), hw)
         r = _resize(r.to(dev, torch.float32).clamp(0.0, 1.0), hw)
-        terms = [(q - r).square().sum(dim=1, keepdim=True)]
+        terms = [shift_tolerant_error(q, r, rgb_shift)]
         for f in extractor.pyramid(torch.cat([q, r])):  # one pass for both
             if feature_distance == "cosine":
                 f = F.normalize(f, dim=1, eps=1e-6)

@@ -28,6 +28,20 @@ def test_a_calibration_keeps_its_feature_distance(tiny_model):
     assert Detector(model).feature_distance == "l2"
 
 
+def test_a_calibration_keeps_its_rgb_shift(tiny_model):
+    from core.anomaly.detect import DetectConfig
+
+    model = ProductModel.load(tiny_model)
+    assert model.metadata["calibration"]["rgb_shift"] == DetectConfig().rgb_shift == 1
+    assert Detector(model, config=DetectConfig(rgb_shift=3)).rgb_shift == 1  # calibrated so
+    old = dict(model.metadata["calibration"])
+    del old["rgb_shift"]  # calibrated before the option existed: the plain RGB error
+    model.metadata["calibration"] = old
+    assert Detector(model).rgb_shift == 0
+    with pytest.raises(ValueError, match="rgb_shift"):
+        DetectConfig(rgb_shift=-1)
+
+
 def test_an_obvious_defect_scores_above_every_good_image(tiny_model, tiny_class):
     from core.io import load_mad_test
 

@@ -5,7 +5,7 @@ import torch.nn.functional as F
 from scipy import ndimage
 
 from core.anomaly.features import FeatureExtractor
-from core.anomaly.score import anomaly_map, gaussian_blur, image_score, resize_map
+from core.anomaly.score import anomaly_map, gaussian_blur, image_score, resize_map, shift_tolerant_error
 
 
 @pytest.fixture(scope="module")
@@ -132,3 +132,19 @@ def test_bad_input(fx):
         anomaly_map(torch.rand(1, 32, 32), torch.rand(1, 32, 32), fx)
     with pytest.raises(ValueError):
         image_score(torch.rand(5))
+
+
+def test_a_one_pixel_edge_shift_is_tolerated_and_a_stain_is_not():
+    part = torch.ones(1, 3, 32, 32)
+    part[..., 8:24, 8:20] = torch.tensor([0.1, 0.2, 0.6]).view(1, 3, 1, 1)
+    moved = torch.roll(part, 1, dims=-1)  # the render draws the edges a pixel off
+    assert float(shift_tolerant_error(part, moved, 0).max()) > 0.5
+    assert float(shift_tolerant_error(part, moved, 1).max()) == 0.0
+    stained = part.clone()
+    stained[..., 14:19, 12:17] = torch.tensor([0.6, 0.5, 0.1]).view(1, 3, 1, 1)
+    plain = shift_tolerant_error(stained, part, 0)
+    tolerant = shift_tolerant_error(stained, part, 1)
+    assert float(tolerant[..., 16, 14]) == pytest.approx(float(plain[..., 16, 14]))
+    assert float(tolerant[..., 16, 14]) > 0.3
+    with pytest.raises(ValueError, match="radius"):
+        shift_tolerant_error(part, part, -1)
