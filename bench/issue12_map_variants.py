@@ -20,21 +20,11 @@ from kornia.morphology import opening
 
 from core.anomaly.calibrate import f1_threshold, false_alarm_budget, robust_threshold
 from core.anomaly.features import FeatureExtractor
-from core.anomaly.score import _resize, gaussian_blur
+from core.anomaly.score import _resize, gaussian_blur, shift_tolerant_error
 from core.evaluation.metrics import image_auroc
 
 torch.set_num_threads(2)
 fx = FeatureExtractor()
-
-
-def shift_min(a, b, k):
-    """min over shifts |d| <= k of sum_c (a(x) - b(x + d))^2 for [B, C, H, W]."""
-    if k == 0:
-        return (a - b).square().sum(1, keepdim=True)
-    h, w = a.shape[-2:]
-    bp = F.pad(b, (k, k, k, k), mode="replicate")
-    return torch.stack([(a - bp[..., dy:dy + h, dx:dx + w]).square().sum(1, keepdim=True)
-                        for dy in range(2 * k + 1) for dx in range(2 * k + 1)]).amin(0)
 
 
 def tolerant_terms(q, r, tol):
@@ -42,10 +32,10 @@ def tolerant_terms(q, r, tol):
     q = _resize(q.float()[None], hw)
     r = _resize(r.float()[None].clamp(0, 1), hw)
     ks = [tol] + [round(tol / s) for s in fx.strides]
-    t = [shift_min(q, r, ks[0])]
+    t = [shift_tolerant_error(q, r, ks[0])]
     for f, k in zip(fx.pyramid(torch.cat([q, r])), ks[1:]):
         a, b = F.normalize(f, dim=1, eps=1e-6).chunk(2)
-        t.append(F.interpolate(shift_min(a, b, k), size=hw, mode="bilinear", align_corners=False))
+        t.append(F.interpolate(shift_tolerant_error(a, b, k), size=hw, mode="bilinear", align_corners=False))
     return torch.cat(t, 1)
 
 
