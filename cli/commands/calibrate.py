@@ -87,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps({k: cal.get(k) for k in ("statistic", "image_threshold", "pixel_threshold",
                                               "uncertain_below", "views", "normals",
                                               "line_photos", "false_alarm_rate",
+                                              "predicted_false_alarm_rate",
                                               "expected_recall")}))
     if args.add_good is not None:
         print(f"{len(cal.get('line_scores') or [])} good line photos in the image threshold "

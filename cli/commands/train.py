@@ -86,6 +86,10 @@ def run(args: argparse.Namespace) -> int:
                   f"defects on the product's cloud:")
             for line in recall_summary(cal["expected_recall"]):
                 print(f"  {line}")
+            if cal.get("predicted_false_alarm_rate") is not None:
+                print(f"expected false alarms on good parts: "
+                      f"{100 * cal['predicted_false_alarm_rate']:.1f}% (by the held-out "
+                      f"views' score tail)")
         print(f"wrote {args.out}: {t['gaussians']} Gaussians, held-out PSNR "
               f"{t['holdout_psnr']:.2f} dB, SSIM {t['holdout_ssim']:.4f}, {t['seconds']:.0f} s")
     return 0

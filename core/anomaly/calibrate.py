@@ -20,13 +20,18 @@ From them:
   the *other* views (leave one view out), so that its own error does not hide itself;
 * thresholds, by ``statistic``: ``"pseudo"`` (the default): the highest F1 between normals
   (with shifted copies) and pseudo-defects with at most 5% false alarms on the normals
-  (:func:`f1_threshold`), and the highest pixel-level F1 against the pseudo-defect masks;
+  (:func:`f1_threshold`) and at least the score that 5% of *new* normals exceed by the
+  normals' log-normal tail (:func:`normal_tail_bound`: about 11 held-out views cannot hold
+  5% empirically, a new normal exceeds the largest of them 1 time in 12), and the highest
+  pixel-level F1 against the pseudo-defect masks;
   ``"robust"``: image threshold = median + ``z`` x 1.4826 x MAD of the held-out scores,
   pixel threshold = (1 + margin) x the ``pixel_quantile`` quantile of their map values.
   Chosen on two generated classes (seed 0, classes 00 and 01, the first generator): mean
   F1 0.939, false alarms 5%, recall 90% for ``"pseudo"`` against 0.849, 0%, 75% for
   ``"robust"`` (too conservative: it never sees a defect); reported on classes never tuned
-  on in docs/RESULTS.md;
+  on in docs/RESULTS.md. The tail bound, on nine tuning classes (seeds 0, 5, 7, 9): false
+  alarms 7.8% -> 3.3%, recall 86 -> 83%, F1 0.911 -> 0.898
+  (``bench/issue12_operating_point.py``);
 * expected recall per defect kind and size, at the image threshold;
 * ``uncertain_below``: the median pose agreement
   (:func:`core.anomaly.detect.pose_agreement`) of the normals less 4 robust sigmas (at
@@ -49,6 +54,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from scipy.stats import t as student_t
 from torch import Tensor
 
 from ..geometry.camera import Camera
@@ -62,6 +68,10 @@ STATISTICS = ("pseudo", "robust")
 SIZE_BUCKETS = ((0.005, "under 0.5% of the image"), (0.02, "0.5-2% of the image"),
                 (1.01, "over 2% of the image"))
 MAX_FALSE_ALARM = 0.05  # the operating point: at most this share of calibration normals
+# ... and at most this share of new normals by the normals' log-normal tail
+# (normal_tail_bound); recorded by a calibration (calibrations from before it: none)
+PREDICTED_FALSE_ALARM = 0.05
+MIN_TAIL_NORMALS = 5  # fewer normals than this: no tail bound
 UNCERTAIN_Z = 4.0  # uncertain below median - max(z robust sigmas, 0.1) of normal agreement
 UNCERTAIN_RANGE = (0.3, 0.95)
 
@@ -73,6 +83,40 @@ def false_alarm_budget(n_normals: int) -> float:
     return max(MAX_FALSE_ALARM, 1.0 / max(n_normals, 1))
 
 
+def _log_normal_fit(scores: list[float]) -> tuple[float, float, int] | None:
+    """(mean, standard deviation, count) of the logs of ``scores``; ``None`` under
+    :data:`MIN_TAIL_NORMALS` scores or without spread."""
+    x = np.log(np.maximum(np.asarray(scores, dtype=np.float64), 1e-12))
+    if len(x) < MIN_TAIL_NORMALS or not np.std(x) > 0:
+        return None
+    return float(x.mean()), float(x.std(ddof=1)), len(x)
+
+
+def normal_tail_bound(scores: list[float], alpha: float) -> float:
+    """The score that a new defect-free image exceeds with probability ``alpha`` if the
+    normals' ``scores`` are log-normal: the upper ``1 - alpha`` prediction bound
+    ``exp(m + t_{n-1}(1 - alpha) * s * sqrt(1 + 1/n))`` of their logs (mean ``m``, standard
+    deviation ``s``, ``n`` scores). The largest of ``n`` normals is exceeded by about
+    ``1 / (n + 1)`` of new ones (8 % with 11 held-out views), so an empirical budget on so few
+    cannot hold 5 %; the bound extrapolates the tail. ``-inf`` (no bound) when the fit is
+    undefined (:func:`_log_normal_fit`)."""
+    fit = _log_normal_fit(scores)
+    if fit is None:
+        return float("-inf")
+    m, s, n = fit
+    return float(np.exp(m + student_t.ppf(1.0 - alpha, n - 1) * s * np.sqrt(1.0 + 1.0 / n)))
+
+
+def predicted_false_alarm(scores: list[float], threshold: float) -> float | None:
+    """The share of new defect-free images above ``threshold`` under the same log-normal
+    predictive distribution as :func:`normal_tail_bound` (``None`` when undefined)."""
+    fit = _log_normal_fit(scores)
+    if fit is None or not threshold > 0:
+        return None
+    m, s, n = fit
+    return float(student_t.sf((np.log(threshold) - m) / (s * np.sqrt(1.0 + 1.0 / n)), n - 1))
+
+
 def robust_threshold(scores: list[float], z: float = 6.0) -> float:
     """``median + z * 1.4826 * MAD`` of ``scores`` (at least just above their median)."""
     t = torch.tensor(scores, dtype=torch.float64)
@@ -82,15 +126,17 @@ def robust_threshold(scores: list[float], z: float = 6.0) -> float:
 
 
 def f1_threshold(normal: list[float], defect: list[float],
-                 max_false_alarm: float = 1.0) -> float:
+                 max_false_alarm: float = 1.0, floor: float = float("-inf")) -> float:
     """The threshold (``score > t`` is anomalous) of the highest F1 of ``defect`` against
-    ``normal`` scores among those that call at most ``max_false_alarm`` of the normals
-    anomalous, half-way between the two scores it falls between (the lowest such threshold
-    when several tie)."""
+    ``normal`` scores among those at or above ``floor`` that call at most
+    ``max_false_alarm`` of the normals anomalous, half-way between the two scores it falls
+    between or at ``floor`` itself (the lowest such threshold when several tie)."""
     values = sorted(set(normal) | set(defect))
     cuts = [values[0] - 1e-9 * max(1.0, abs(values[0]))]
     cuts += [(a + b) / 2 for a, b in zip(values, values[1:])]
     cuts.append(values[-1] * (1 + 1e-9) + 1e-12)
+    if np.isfinite(floor):
+        cuts = sorted([floor] + [t for t in cuts if t > floor])
     n, d = np.asarray(normal), np.asarray(defect)
     best, best_f1 = cuts[-1], -1.0
     for t in cuts:
@@ -211,6 +257,7 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
             if progress:
                 progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
     cal["z"] = z
+    cal["predicted_false_alarm_target"] = PREDICTED_FALSE_ALARM
     if statistic == "robust" or not defects:
         cal["operating_point"] = "robust"
         # the pixel threshold from the normals under their own robust threshold
@@ -277,16 +324,22 @@ def image_operating_point(cal: dict) -> dict:
     else:
         confident = [d for d in defects if lo is None or d["agreement"] >= lo] or defects
         budget = false_alarm_budget(len(normals))
-        f1_thr = f1_threshold(normals, [d["score"] for d in confident], budget)
+        alpha = cal.get("predicted_false_alarm_target")
+        floor = normal_tail_bound(normals, alpha) if alpha else float("-inf")
+        f1_thr = f1_threshold(normals, [d["score"] for d in confident], budget, floor)
         cap = robust_threshold(normals, z)
         t = min(f1_thr, cap)
-        cal.update(image_threshold=t, f1_threshold=f1_thr, robust_threshold=cap, statistic=(
+        tail = (f", at least the score that {alpha:.1%} of new normals exceed by the "
+                f"normals' log-normal tail ({floor:.4g})" if np.isfinite(floor) else "")
+        cal.update(image_threshold=t, f1_threshold=f1_thr, robust_threshold=cap,
+                   tail_bound=floor if np.isfinite(floor) else None, statistic=(
             "pseudo: image and pixel thresholds of the highest F1 between held-out normals "
             f"(and shifted copies{line}) and synthetic 3D defects on the product's cloud "
             f"added to the held-out photos, with at most {budget:.0%} false alarms on the "
-            f"normals, at most their median + {z:g} robust sigmas; images whose pose "
+            f"normals{tail}, at most their median + {z:g} robust sigmas; images whose pose "
             f"agreement is below {lo if lo is not None else 0:.2f} are uncertain and left out"))
     cal["false_alarm_rate"] = float(np.mean(np.asarray(normals) > t))
+    cal["predicted_false_alarm_rate"] = predicted_false_alarm(normals, t)
     if defects:
         cal["expected_recall"] = expected_recall(defects, t)
     med = float(np.median(normals))

@@ -119,6 +119,10 @@ class Thresholds(BaseModel):
     calibration_false_alarm_rate: Optional[float] = Field(
         None, description="share of the calibration's normals (held-out views and good line "
                           "photos) above the calibrated image threshold")
+    predicted_false_alarm_rate: Optional[float] = Field(
+        None, description="share of new good parts expected above the calibrated image "
+                          "threshold, by the log-normal tail of the calibration normals' "
+                          "scores (the threshold keeps it at most 5 %)")
 
 
 class GoodPhoto(BaseModel):

@@ -565,7 +565,8 @@ class ModelRegistry:
                 "overridden": bool(o), "uncertain_below": json_number(cal.get("uncertain_below")),
                 "statistic": cal.get("statistic"), "expected_recall": cal.get("expected_recall"),
                 "good_photos": len(cal.get("line_scores") or []),
-                "calibration_false_alarm_rate": json_number(cal.get("false_alarm_rate"))}
+                "calibration_false_alarm_rate": json_number(cal.get("false_alarm_rate")),
+                "predicted_false_alarm_rate": json_number(cal.get("predicted_false_alarm_rate"))}
 
 
 def effective_thresholds(det) -> tuple[float | None, float | None]:

@@ -7,7 +7,13 @@ import pytest
 import torch
 
 from core.anomaly import Detector, normalize_score
-from core.anomaly.calibrate import expected_recall, f1_threshold, shifted
+from core.anomaly.calibrate import (
+    expected_recall,
+    f1_threshold,
+    normal_tail_bound,
+    predicted_false_alarm,
+    shifted,
+)
 from core.anomaly.detect import pose_agreement
 from core.anomaly.pseudo import KINDS, defective_cloud, pseudo_defect, visible_gaussians
 from core.io import ProductModel
@@ -34,6 +40,47 @@ def test_f1_threshold_lies_between_normals_and_defects():
     # one normal among the defects: with a 5% false-alarm budget it stays below
     t = f1_threshold([1.0, 2.0, 3.0, 6.5], [5.0, 6.0, 7.0], max_false_alarm=0.0)
     assert t > 6.5
+
+
+def test_f1_threshold_keeps_to_its_floor():
+    normal, defect = [1.0, 2.0, 3.0], [5.0, 6.0, 7.0]
+    assert f1_threshold(normal, defect, floor=4.5) == 4.5  # the floor itself is a cut
+    t = f1_threshold(normal, defect, floor=5.5)
+    assert t == 5.5  # the lowest cut at or above it (the highest F1 left)
+
+
+def test_the_tail_bound_holds_its_false_alarm_rate_where_the_largest_normal_does_not():
+    """Eleven log-normal normals, 4000 times: a new normal exceeds the bound at 5% about 5%
+    of the time, and the largest of the eleven about 1/12 of the time (the empirical
+    budget's threshold with so few normals); the predicted rate at the bound is the target."""
+    rng = np.random.default_rng(0)
+    over_bound, over_max = [], []
+    for _ in range(4000):
+        normals = np.exp(rng.normal(0.0, 0.5, 11)).tolist()
+        new = float(np.exp(rng.normal(0.0, 0.5)))
+        bound = normal_tail_bound(normals, 0.05)
+        over_bound.append(new > bound)
+        over_max.append(new > max(normals))
+    assert 0.04 < np.mean(over_bound) < 0.06
+    assert 0.07 < np.mean(over_max) < 0.10
+    assert predicted_false_alarm(normals, bound) == pytest.approx(0.05)
+    assert normal_tail_bound([1.0, 2.0], 0.05) == float("-inf")  # too few to fit a tail
+
+
+def test_a_calibration_without_a_tail_target_keeps_its_threshold(tiny_model):
+    """Calibrations from before the tail bound derive the same threshold as before; with a
+    target, the threshold is at least the bound (or the robust cap)."""
+    from core.anomaly.calibrate import image_operating_point
+
+    cal = ProductModel.load(tiny_model).metadata["calibration"]
+    old = image_operating_point({k: v for k, v in cal.items()
+                                 if k != "predicted_false_alarm_target"})
+    assert old["tail_bound"] is None and "log-normal" not in old["statistic"]
+    strict = image_operating_point({**cal, "predicted_false_alarm_target": 0.001})
+    assert strict["image_threshold"] >= old["image_threshold"]
+    assert strict["f1_threshold"] >= strict["tail_bound"]
+    assert strict["image_threshold"] == min(strict["robust_threshold"], strict["f1_threshold"])
+    assert strict["predicted_false_alarm_rate"] <= old["predicted_false_alarm_rate"]
 
 
 def test_shifted_fills_with_white():
@@ -158,6 +205,7 @@ def test_good_line_photos_join_the_normals_of_the_image_threshold(tiny_model, ti
         add_good_photos,
         f1_threshold,
         false_alarm_budget,
+        normal_tail_bound,
         robust_threshold,
     )
     from core.io.images import read_image
@@ -177,8 +225,9 @@ def test_good_line_photos_join_the_normals_of_the_image_threshold(tiny_model, ti
     normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"]) if a >= lo]
     normals += cal["line_scores"]
     defects = [d["score"] for d in cal["pseudo_defects"] if d["agreement"] >= lo]
+    floor = normal_tail_bound(normals, cal["predicted_false_alarm_target"])
     assert cal["image_threshold"] == pytest.approx(min(
-        f1_threshold(normals, defects, false_alarm_budget(len(normals))),
+        f1_threshold(normals, defects, false_alarm_budget(len(normals)), floor),
         robust_threshold(normals)))
     assert f"also {len(line)} good photos from the line" in cal["statistic"]
 
