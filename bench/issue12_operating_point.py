@@ -16,16 +16,19 @@ import sys
 import numpy as np
 
 from core.anomaly.calibrate import image_operating_point, strip_examples
+from core.evaluation.evaluate import verdict_rates
 
 TARGETS = (None, 0.05, 0.025, 0.01)
 
 
 def verdicts(per_image, t):
-    good = np.array([s for n, s, lab in per_image if "/good/" in n and lab != "uncertain"])
-    bad = np.array([s for n, s, lab in per_image if "/good/" not in n and lab != "uncertain"])
-    tp, fp = int((bad > t).sum()), int((good > t).sum())
-    return {"f1": 2 * tp / (2 * tp + fp + len(bad) - tp), "false_alarm": fp / len(good),
-            "recall": tp / len(bad)}
+    """The evaluation's figures (core.evaluation.verdict_rates) with every image whose pose
+    was found labelled again at threshold ``t``."""
+    labels = [lab if lab == "uncertain" else ("anomalous" if s > t else "normal")
+              for _, s, lab in per_image]
+    r = verdict_rates(labels, [0 if "/good/" in n else 1 for n, _, _ in per_image])
+    return {"f1": r["image_f1_at_threshold"], "false_alarm": r["false_alarm_rate"],
+            "recall": r["recall"]}
 
 
 pairs = list(zip(sys.argv[1::2], sys.argv[2::2]))
