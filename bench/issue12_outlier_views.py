@@ -47,8 +47,8 @@ def set_apart(cal):
     defects = [d["score"] for d in cal["pseudo_defects"] if d["agreement"] >= lo]
     floor = cm.normal_tail_bound(inliers, cm.PREDICTED_FALSE_ALARM)
     t = min(cm.f1_threshold(inliers, defects, cm.false_alarm_budget(len(inliers)), floor), cap)
-    b = len(apart) / nv
-    return t, b + (1 - b) * cm.predicted_false_alarm(inliers, t), apart
+    b, p = len(apart) / nv, cm.predicted_false_alarm(inliers, t)
+    return t, (float("nan") if p is None else b + (1 - b) * p), apart
 
 
 rows = {}
@@ -61,7 +61,8 @@ for arg in sys.argv[1:]:
     with open(result) as f:
         per_image = json.loads(f.readline())["per_image"]
     today = cm.image_operating_point({**cal, "predicted_false_alarm_target": cm.PREDICTED_FALSE_ALARM})
-    t0, p0 = today["image_threshold"], today["predicted_false_alarm_rate"]
+    t0 = today["image_threshold"]
+    p0 = today["predicted_false_alarm_rate"] if today["predicted_false_alarm_rate"] is not None else float("nan")
     t1, p1, apart = set_apart(cal)
     v0, v1 = verdicts(per_image, t0), verdicts(per_image, t1)
     rows.setdefault(group, []).append((v0, v1))

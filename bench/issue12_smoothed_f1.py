@@ -37,8 +37,8 @@ def smoothed_threshold(normals, defects, floor, cap, normal_count):
     best, best_f1 = grid[-1], -1.0
     for t in grid:
         tp = norm.sf((np.log(t) - ld) / h).sum()
-        fp = (len(normals) * cm.predicted_false_alarm(normals, t) if normal_count == "tail"
-              else float((np.asarray(normals) > t).sum()))
+        tail = cm.predicted_false_alarm(normals, t) if normal_count == "tail" else None
+        fp = len(normals) * tail if tail is not None else float((np.asarray(normals) > t).sum())
         f1 = 2 * tp / (2 * tp + fp + len(ld) - tp)
         if f1 > best_f1 + 1e-12:
             best, best_f1 = t, f1
@@ -55,7 +55,8 @@ for arg in sys.argv[1:]:
     cur = cm.image_operating_point({**cal, "predicted_false_alarm_target": cm.PREDICTED_FALSE_ALARM})
     normals, lo = cm._normal_scores(cal), cal["uncertain_below"]
     d = np.array([x["score"] for x in cal["pseudo_defects"] if x["agreement"] >= lo])
-    floor, cap = cur["tail_bound"], cur["robust_threshold"]
+    cap = cur["robust_threshold"]
+    floor = cur["tail_bound"] or min(normals)  # no tail fit: from the lowest normal
     ts = {"today": cur["image_threshold"],
           "sm_emp": smoothed_threshold(normals, d, floor, cap, "emp"),
           "sm_tail": smoothed_threshold(normals, d, floor, cap, "tail")}
