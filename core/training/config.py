@@ -48,11 +48,15 @@ class TrainConfig:
 
     @staticmethod
     def cpu(**overrides) -> TrainConfig:
-        """Fits in minutes on 2 CPU cores at 128 px (lego, 100 views: 185 s, 30.2 dB on
-        its 200 test views; with 3DGS's 0.3 px^2 low-pass 242 s and 29.2 dB; a 30k cap
-        made every later render, so pose search, twice as slow)."""
-        cfg = TrainConfig(densify=DensifyConfig(start=200, stop=2200, every=100,
-                                                reset_every=1000, max_gaussians=15_000))
+        """Fits in minutes on 2 CPU cores at 128 px: 6000 iterations, densifying from 400 to
+        4400 with an opacity reset every 2000. On two generated tuning classes that took
+        6.5-7.2 min, against 3.6-4.1 min at 3000, and gained 0.4 and 0.7 dB held out
+        (docs/RESULTS.md, thirteenth session). At 3000, lego (100 views) took 185 s for
+        30.2 dB on its 200 test views; 3DGS's 0.3 px^2 low-pass gave 242 s and 29.2 dB; a
+        30k cap made every later render, so pose search, twice as slow."""
+        cfg = TrainConfig(iterations=6000,
+                          densify=DensifyConfig(start=400, stop=4400, every=100,
+                                                reset_every=2000, max_gaussians=15_000))
         return cfg.with_overrides(**overrides)
 
     @staticmethod

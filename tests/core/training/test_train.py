@@ -124,12 +124,12 @@ def test_1000_iterations_train_as_well_as_1100(tiny_class):
 
 def test_a_shortened_run_keeps_the_schedule_in_proportion():
     """``--iterations 1100`` on the cpu preset once kept densifying up to the last step (the
-    preset stops at 2200 of 3000) and saved Gaussians it never fitted: 28.1 dB held out on a
+    preset stopped at 2200 of 3000) and saved Gaussians it never fitted: 28.1 dB held out on a
     64 px class against 33.0 dB with the schedule scaled (docs/RESULTS.md)."""
     from core.training import TrainConfig
 
     base = TrainConfig.cpu()
-    for n in (1100, 6000):
+    for n in (1100, 3000, 12000):
         cfg = TrainConfig.cpu(iterations=n)
         f = n / base.iterations
         assert cfg.densify.stop == round(base.densify.stop * f) < n
