@@ -14,19 +14,17 @@ import json
 import sys
 
 import numpy as np
+from relabel import relabelled_rates
 
 from core.anomaly.calibrate import image_operating_point, strip_examples
-from core.evaluation.evaluate import verdict_rates
 
 TARGETS = (None, 0.05, 0.025, 0.01)
 
 
 def verdicts(per_image, t):
-    """The evaluation's figures (core.evaluation.verdict_rates) with every image whose pose
-    was found labelled again at threshold ``t``."""
-    labels = [lab if lab == "uncertain" else ("anomalous" if s > t else "normal")
-              for _, s, lab in per_image]
-    r = verdict_rates(labels, [0 if "/good/" in n else 1 for n, _, _ in per_image])
+    """The evaluation's figures with every image whose pose was found labelled again at
+    threshold ``t`` (bench/relabel.py)."""
+    r = relabelled_rates(per_image, t)
     return {"f1": r["image_f1_at_threshold"], "false_alarm": r["false_alarm_rate"],
             "recall": r["recall"]}
 

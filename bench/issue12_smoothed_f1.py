@@ -16,17 +16,14 @@ import json
 import sys
 
 import numpy as np
+from relabel import relabelled_rates
 from scipy.stats import norm
-
-from core.evaluation.evaluate import verdict_rates
 
 cm = importlib.import_module("core.anomaly.calibrate")  # the module, not the function
 
 
 def verdicts(per_image, t):
-    labels = [lab if lab == "uncertain" else ("anomalous" if s > t else "normal")
-              for _, s, lab in per_image]
-    r = verdict_rates(labels, [0 if "/good/" in n else 1 for n, _, _ in per_image])
+    r = relabelled_rates(per_image, t)
     return r["image_f1_at_threshold"], r["false_alarm_rate"], r["recall"]
 
 
