@@ -5,6 +5,8 @@ overall and per type.
 
     python bench/issue12_rgb_shift.py MODEL CLASS_DIR SHIFT OUT_DIR
     python bench/issue12_rgb_shift.py MODEL CLASS_DIR keep   (the model as calibrated)
+
+OMP_NUM_THREADS sets the torch threads (2 when unset).
 """
 import json
 import shutil
@@ -18,7 +20,7 @@ from core.evaluation.evaluate import evaluate_detection
 from core.io import ProductModel
 from core.io.layouts import load_test_items
 
-torch.set_num_threads(2)
+torch.set_num_threads(int(__import__("os").environ.get("OMP_NUM_THREADS", 2)))
 model_dir, data, shift = sys.argv[1], sys.argv[2], sys.argv[3]
 out = model_dir
 if shift != "keep":

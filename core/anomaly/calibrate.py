@@ -6,8 +6,9 @@ whose pose it does not get:
 
 * normals: each held-out view, and ``shifts`` copies of it moved by a few pixels (a small
   pan of the camera; the background is white, so nothing is lost at the border);
-* pseudo-defects: for each held-out view, one defect of each kind (Burrs, Missing,
-  Stains), of a random size, added to the real photo.
+* pseudo-defects: for each held-out view, ``defects_per_kind`` defects of each kind (Burrs,
+  Missing, Stains; one by default: two moved no threshold at 64 px and added a false alarm
+  at 128 px, docs/RESULTS.md), of a random size, added to the real photo.
 
 From them:
 
@@ -181,7 +182,7 @@ def _pixel_f1_threshold(maps: list[Tensor], masks: list[Tensor], normals: list[T
 
 def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts: int = 1,
               seed: int = 0, margin: float = 0.1, pixel_quantile: float = 0.999,
-              z: float = 6.0, normal_error: bool = True,
+              z: float = 6.0, normal_error: bool = True, defects_per_kind: int = 1,
               progress: Callable[[str], None] | None = None) -> dict:
     """Run ``detector`` (a :class:`core.anomaly.Detector`) on calibration images made from
     ``views`` (held-out, defect-free, with their cameras) and derive its term weights,
@@ -242,20 +243,22 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     cal["uncertain_below"] = uncertain_below
     defects = []
     cloud = detector.cloud.to("cpu")
-    for vi, v in enumerate(views):  # pseudo-defects: expected recall and report, always
-        for kind in KINDS:
-            pd = pseudo_defect(cloud, v.camera.scaled(*size), v.image, kind, rng)
-            if pd is None:
-                continue
-            t, a, cam = run(pd.image)
-            amap = detector.combine(t, weights)
-            if field_of_others is not None:  # the view's own normal error left out
-                amap = field_of_others(vi).normalise(amap, cam)
-            defects.append({"kind": kind, "area": pd.area, "score": float(amap.max()),
-                            "agreement": a, "map": resize_map(amap, size[::-1]).cpu(),
-                            "mask": pd.mask.cpu(), "image": pd.image})
-            if progress:
-                progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
+    # pseudo-defects, for the expected recall and the report always; round by round, so that
+    # a calibration with more rounds begins with the same defects as one with fewer
+    for vi, v, kind in [(vi, v, kind) for _ in range(defects_per_kind)
+                        for vi, v in enumerate(views) for kind in KINDS]:
+        pd = pseudo_defect(cloud, v.camera.scaled(*size), v.image, kind, rng)
+        if pd is None:
+            continue
+        t, a, cam = run(pd.image)
+        amap = detector.combine(t, weights)
+        if field_of_others is not None:  # the view's own normal error left out
+            amap = field_of_others(vi).normalise(amap, cam)
+        defects.append({"kind": kind, "area": pd.area, "score": float(amap.max()),
+                        "agreement": a, "map": resize_map(amap, size[::-1]).cpu(),
+                        "mask": pd.mask.cpu(), "image": pd.image})
+        if progress:
+            progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
     cal["z"] = z
     cal["predicted_false_alarm_target"] = PREDICTED_FALSE_ALARM
     if statistic == "robust" or not defects:

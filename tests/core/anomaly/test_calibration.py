@@ -281,3 +281,14 @@ def test_robust_calibration_is_median_plus_six_sigmas_of_the_views(model):
     assert cal["statistic"].startswith("robust")
     assert cal["normals"] == cal["views"] == len(views)  # no shifted copies
     assert cal["image_threshold"] == robust_threshold(cal["scores"])
+
+
+def test_more_pseudo_defect_rounds_begin_with_the_defects_of_fewer(model):
+    from core.anomaly import calibrate
+
+    views = list(model.holdout_views[:2])  # two, without shifted copies: cheaper
+    one = calibrate(Detector(model), views, shifts=0, defects_per_kind=1)["pseudo_defects"]
+    two = calibrate(Detector(model), views, shifts=0, defects_per_kind=2)["pseudo_defects"]
+    assert 0 < len(one) < len(two) <= 2 * len(views) * len(KINDS)
+    assert [d["score"] for d in two[:len(one)]] == pytest.approx([d["score"] for d in one])
+    assert [d["kind"] for d in two[:len(one)]] == [d["kind"] for d in one]
