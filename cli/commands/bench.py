@@ -9,11 +9,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from core.evaluation.bench_mad import bench_mad, markdown_table
 from core.evaluation.bench_raster import RASTER_COUNTS, RASTER_SIZES, bench_raster
+from core.io.jsonio import json_text
 from core.training import TrainConfig
 
 from ..main import UserError, positive_int
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
                               in_process=args.in_process, omp_passive=args.omp_passive,
                               log=None if args.json else lambda s: print(s, flush=True))
         if args.json:
-            print(json.dumps(result))
+            print(json_text(result))
         return 0
     if args.benchmark == "load":
         return _load(args)
@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         result = bench_store(args.load_model, Path(args.image).read_bytes(),
                              products=args.products, max_loaded=args.max_loaded,
                              detections=args.detections, threads=args.bench_threads, log=log)
-        print(json.dumps(result))
+        print(json_text(result))
         return 0
     if not args.data_root:
         raise UserError("bench mad needs DATA_ROOT, a folder of MAD-layout classes")
@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     result = bench_mad(root, models, config, limit=args.limit, reuse=args.reuse, log=log,
                        log_images=not args.quiet)
     print(markdown_table(result["classes"], result["mean"]))
-    print(json.dumps({"preset": args.preset, **result}))
+    print(json_text({"preset": args.preset, **result}))
     return 0
 
 
@@ -152,8 +152,8 @@ def _load(args: argparse.Namespace) -> int:
             r = load_round(url, model_id, image, clients=args.clients, seconds=args.seconds,
                            pid=pid)
             rounds.append(r)
-            log(f"round {k + 1}/{args.rounds}: {json.dumps(r)}")
-        print(json.dumps({"url": url, "model": model_id, "rounds": rounds}))
+            log(f"round {k + 1}/{args.rounds}: {json_text(r)}")
+        print(json_text({"url": url, "model": model_id, "rounds": rounds}))
     finally:
         if server is not None:
             server.terminate()

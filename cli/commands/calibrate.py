@@ -6,7 +6,6 @@ or only add good line photos to the calibration the model has (``--add-good``)."
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -16,6 +15,7 @@ from core.anomaly.detect import NORMAL_ERROR
 from core.evaluation.report import calibration_report
 from core.io import ProductModel
 from core.io.images import list_images, png_bytes, read_image
+from core.io.jsonio import json_text
 
 from ..main import existing_path
 
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if "expected_recall" in cal:
         for line in recall_summary(cal["expected_recall"]):
             print(f"expected recall: {line}", file=sys.stderr)
-    print(json.dumps({k: cal.get(k) for k in ("statistic", "image_threshold", "pixel_threshold",
+    print(json_text({k: cal.get(k) for k in ("statistic", "image_threshold", "pixel_threshold",
                                               "uncertain_below", "views", "normals",
                                               "line_photos", "false_alarm_rate",
                                               "predicted_false_alarm_rate",

@@ -4,10 +4,10 @@ the field names of the HTTP API's answer."""
 from __future__ import annotations
 
 import argparse
-import json
 
 from core.anomaly import DetectionResult, Detector
 from core.io import read_image
+from core.io.jsonio import json_text
 
 from ..main import existing_path, output_file
 
@@ -48,5 +48,5 @@ def run(args: argparse.Namespace) -> int:
 
         save_overlay(args.overlay, image, res,
                      threshold=det.effective_thresholds()[0] if det.calibrated else None)
-    print(json.dumps(result_summary(res), indent=None if args.json else 2))
+    print(json_text(result_summary(res), indent=None if args.json else 2))
     return 0

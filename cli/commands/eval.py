@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from core.anomaly import Detector
 from core.evaluation import evaluate_detection, save_overlay, subset
 from core.io import load_test_items, read_image
+from core.io.jsonio import json_text
 
 from ..main import existing_path, positive_int
 
@@ -51,5 +51,5 @@ def run(args: argparse.Namespace) -> int:
                              truth=item.mask[0], threshold=threshold)
     result = {"class": Path(args.dataset).name,
               **evaluate_detection(det, items, None if args.quiet else log, keep)}
-    print(json.dumps(result, indent=None if args.json else 2))
+    print(json_text(result, indent=None if args.json else 2))
     return 0

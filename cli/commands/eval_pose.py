@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from core.anomaly import DetectConfig, Detector
 from core.evaluation import evaluate_pose, subset
 from core.io import detect_layout, load_nerf_test, load_test_items
+from core.io.jsonio import json_text
 from core.pose import RefineConfig
 
 from ..main import existing_path, positive_int
@@ -37,5 +37,5 @@ def run(args: argparse.Namespace) -> int:
         items = load_test_items(args.dataset, size, masks=det.mode != "scene")
     result = evaluate_pose(det, subset(items, args.limit), None if args.quiet else log)
     result["method"] = args.method
-    print(json.dumps(result, indent=None if args.json else 2))
+    print(json_text(result, indent=None if args.json else 2))
     return 0

@@ -4,11 +4,11 @@ at the known poses of a NeRF split (e.g. lego's 200 test views), white backgroun
 from __future__ import annotations
 
 import argparse
-import json
 
 import torch
 
 from core.io import ProductModel, load_nerf_split
+from core.io.jsonio import json_text
 from core.training import render_quality
 
 from ..main import existing_path, positive_int
@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     size = args.size or model.train_views[0].camera.width
     views = load_nerf_split(args.dataset, args.split, size)
     psnr, ssim = render_quality(model.cloud, views, torch.ones(3))
-    print(json.dumps({"split": args.split, "views": len(views), "size": size,
+    print(json_text({"split": args.split, "views": len(views), "size": size,
                       "psnr": psnr, "ssim": ssim, "gaussians": len(model.cloud),
                       "train_seconds": model.metadata["training"]["seconds"]}))
     return 0

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from core.anomaly.calibrate import recall_summary
 from core.io import load_train_views, read_image
+from core.io.jsonio import json_text
 from core.io.layouts import capture_similarity, seed_points
 from core.training import TrainConfig, TrainProgress, build_model
 
@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     model.save(args.out)
     meta = model.metadata
     if args.json:
-        print(json.dumps(meta, indent=2))
+        print(json_text(meta, indent=2))
     else:
         t = meta["training"]
         for w in t.get("warnings", []):

@@ -70,6 +70,23 @@ def json_number(value, digits: int | None = None) -> float | None:
     return round(f, digits) if digits is not None else f
 
 
+def finite_json(obj):
+    """``obj`` (dicts, lists, tuples, scalars) with every NaN or infinite float as ``None``:
+    strict JSON, which has neither, for what the command line prints."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return obj
+
+
+def json_text(obj, indent: int | None = None) -> str:
+    """``obj`` as strict JSON text (:func:`finite_json`: an undefined figure is ``null``)."""
+    return json.dumps(finite_json(obj), indent=indent, allow_nan=False)
+
+
 def parse_json(raw: bytes | str):
     """JSON text (UTF-8 bytes or a string) -> Python objects; ``ValueError`` with a readable
     message for anything that is not (bad encoding, bad syntax, nesting too deep)."""
