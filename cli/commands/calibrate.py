@@ -85,10 +85,10 @@ def run(args: argparse.Namespace) -> int:
         for line in recall_summary(cal["expected_recall"]):
             print(f"expected recall: {line}", file=sys.stderr)
     print(json_text({k: cal.get(k) for k in ("statistic", "image_threshold", "pixel_threshold",
-                                              "uncertain_below", "views", "normals",
-                                              "line_photos", "false_alarm_rate",
-                                              "predicted_false_alarm_rate",
-                                              "expected_recall")}))
+                                             "uncertain_below", "views", "normals",
+                                             "line_photos", "false_alarm_rate",
+                                             "predicted_false_alarm_rate",
+                                             "expected_recall")}))
     if args.add_good is not None:
         print(f"{len(cal.get('line_scores') or [])} good line photos in the image threshold "
               f"(of {cal.get('line_photos', 0)} sent; a photo whose pose was not found "

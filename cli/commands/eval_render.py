@@ -28,6 +28,6 @@ def run(args: argparse.Namespace) -> int:
     views = load_nerf_split(args.dataset, args.split, size)
     psnr, ssim = render_quality(model.cloud, views, torch.ones(3))
     print(json_text({"split": args.split, "views": len(views), "size": size,
-                      "psnr": psnr, "ssim": ssim, "gaussians": len(model.cloud),
-                      "train_seconds": model.metadata["training"]["seconds"]}))
+                     "psnr": psnr, "ssim": ssim, "gaussians": len(model.cloud),
+                     "train_seconds": model.metadata["training"]["seconds"]}))
     return 0
