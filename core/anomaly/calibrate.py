@@ -194,6 +194,8 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         raise ValueError("calibration needs at least one defect-free view")
     if statistic not in STATISTICS:
         raise ValueError(f"unknown statistic {statistic!r}: one of {STATISTICS}")
+    if defects_per_kind < 1:
+        raise ValueError(f"defects_per_kind must be >= 1, got {defects_per_kind}")
     rng = np.random.default_rng(seed)
     detector.apply_calibration({})  # start uncalibrated: the config's feature distance
     size = detector.working_size
