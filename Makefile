@@ -23,8 +23,9 @@ serve: install
 lint: install
 	$(VENV)/bin/ruff check .
 
+# one worker per core; tests that share a trained model build it once per worker
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist worksteal
 
 test-slow: install
 	$(PY) -m pytest -q -m slow

@@ -11,7 +11,9 @@ import torch  # noqa: E402
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 LEGO = SHARED / "data" / "nerf_synthetic" / "lego"
 
-torch.set_num_threads(2)
+# One thread per pytest-xdist worker (`make test` runs one worker per core), both threads
+# of a 2-core machine otherwise.
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 
 @pytest.fixture
