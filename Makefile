@@ -23,9 +23,9 @@ serve: install
 lint: install
 	$(VENV)/bin/ruff check .
 
-# one worker per core; tests that share a trained model build it once per worker
+# one worker per core (at most 4: each builds the shared trained models once, ~0.5 GB)
 test: install
-	$(PY) -m pytest -q -n auto --dist worksteal
+	$(PY) -m pytest -q -n auto --maxprocesses 4 --dist worksteal
 
 test-slow: install
 	$(PY) -m pytest -q -m slow
