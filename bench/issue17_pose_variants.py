@@ -27,7 +27,7 @@ from core.io.layouts import load_nerf_test, load_test_items
 torch.set_num_threads(2)
 model, data, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
 base = DetectConfig()
-coarse_keys = {"k": "top_k", "h": "hypotheses"}
+coarse_keys = {"k": "top_k", "h": "hypotheses", "pnp": "pnp"}
 refine_keys = {"fin": "finalists", "screen": "screen_iterations", "ofl": "outlier_from_level",
                "robl": "robust_from_level"}
 tuple_keys = {"levels": ("levels", int), "its": ("iterations", int),

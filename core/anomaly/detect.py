@@ -165,10 +165,10 @@ class Detector:
         if descriptors is None or descriptors.shape[0] != len(model.train_views):
             descriptors = CoarseSearch.describe(model.train_views, self.extractor)
             model.extras["descriptors"] = descriptors
-        self.coarse = CoarseSearch(model.train_views, descriptors, self.extractor,
-                                   self.config.coarse)
-        self._coarse_lock = threading.Lock()
         self.background = torch.ones(3, device=self.device)
+        self.coarse = CoarseSearch(model.train_views, descriptors, self.extractor,
+                                   self.config.coarse, depth_of=self.view_depth)
+        self._coarse_lock = threading.Lock()
         cam = model.train_views[0].camera
         self.working_size = (cam.width, cam.height)
         self.plate: Tensor | None = None
@@ -318,6 +318,15 @@ class Detector:
             c = self.compare(query, pose, query_alpha, raw)
         timings["score"] = time.perf_counter() - t0
         return pose, c, timings
+
+    @torch.no_grad()
+    def view_depth(self, i: int) -> Tensor:
+        """Camera-space depth ``[H, W]`` of training view ``i``'s render where the part
+        covers the pixel (alpha > 0.5), else 0."""
+        out = render(self.cloud, self.model.train_views[i].camera.to(self.device),
+                     self.background)
+        alpha = out.alpha[0]
+        return torch.where(alpha > 0.5, out.depth[0] / alpha.clamp_min(1e-6), 0.0)
 
     def estimate_pose(self, query: Tensor) -> tuple[PoseResult, dict[str, float]]:
         """Pose of ``query`` at the working size: coarse search, then refinement."""

@@ -9,6 +9,13 @@
 3. Correction: the similarity's in-plane rotation, scale and shift are turned into a
    camera motion (roll about the optical axis, a move along it, a small pan/tilt), so the
    hypothesis starts closer than the discrete training pose.
+4. Lifting (``CoarseConfig.pnp``, with a depth source): the view's matched points are
+   lifted to 3D by the view's rendered depth and the query's camera is solved by PnP +
+   RANSAC (OpenCV EPnP, then an iterative polish on the inliers), a full 6-DoF start that
+   also corrects the out-of-plane offset between the query and the nearest training view.
+   It replaces the similarity's start where it has at least ``min_inliers`` inliers and
+   lands near the view. On lego's val views the best start came 0.026 rad from the truth
+   instead of 0.26 (docs/RESULTS.md, fifteenth session). An option, off by default.
 
 The ``hypotheses`` best starting cameras are returned for refinement to choose among.
 """
@@ -16,6 +23,7 @@ The ``hypotheses`` best starting cameras are returned for refinement to choose a
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -40,6 +48,13 @@ class CoarseConfig:
     ratio: float = 0.8  # Lowe's ratio test
     min_inliers: int = 8  # below this a match gives no correction
     max_scale_change: float = 1.6
+    # a full 6-DoF start from the matches: the training view's SIFT points lifted to 3D by
+    # its rendered depth, then PnP + RANSAC on the query's points (needs a depth source).
+    # Off by default: it raised the coarse hit rate on every class measured (lego 15 ->
+    # 100 %) without changing the final poses there, but on the 40 px test model a large
+    # painted defect then ended at a pose too poor to judge ("uncertain"; fifteenth session)
+    pnp: bool = False
+    pnp_error_px: float = 3.0  # RANSAC reprojection error, query pixels
 
 
 @dataclass
@@ -67,7 +82,10 @@ class CoarseSearch:
     """Holds a model's training views, their descriptors and (lazily) their SIFT features."""
 
     def __init__(self, views: list[View], descriptors: Tensor, extractor: FeatureExtractor,
-                 config: CoarseConfig | None = None):
+                 config: CoarseConfig | None = None,
+                 depth_of: Callable[[int], Tensor] | None = None):
+        """``depth_of(i)``: the camera-space depth ``[H, W]`` of training view ``i`` at its
+        own size (0 off the part), for :attr:`CoarseConfig.pnp`."""
         if descriptors.shape[0] != len(views):
             raise ValueError(f"{descriptors.shape[0]} descriptors for {len(views)} views")
         self.views = views
@@ -77,6 +95,8 @@ class CoarseSearch:
         self._sift = cv2.SIFT_create()
         self._matcher = cv2.BFMatcher(cv2.NORM_L2)
         self._view_features: dict[int, tuple] = {}
+        self._depth_of = depth_of
+        self._depths: dict[int, np.ndarray] = {}
 
     @staticmethod
     def describe(views: list[View], extractor: FeatureExtractor) -> Tensor:
@@ -107,11 +127,15 @@ class CoarseSearch:
         for i in order:
             cam = self.views[i].camera.scaled(w, h)
             v_pts, v_desc, v_shape = self._view_feature(i)
-            inliers, M = self._match(v_pts, v_desc, q_pts, q_desc)
+            inliers, M, pairs = self._match(v_pts, v_desc, q_pts, q_desc)
             corrected = False
             if M is not None and inliers >= cfg.min_inliers:
                 # pixel coordinates of the SIFT images -> the query's resolution
                 cam, corrected = self._corrected(cam, M, v_shape, q_shape, w, h)
+            if cfg.pnp and self._depth_of is not None and pairs is not None:
+                solved = self._pnp(i, cam, *pairs, v_shape, q_shape, w, h)
+                if solved is not None and solved[1] >= cfg.min_inliers:
+                    cam, inliers, corrected = solved[0], solved[1], True
             hyps.append(Hypothesis(cam, i, float(sims[i]), inliers, corrected))
         # a handful of RANSAC inliers happens by chance: below min_inliers a match does
         # not outrank the descriptor's order
@@ -121,19 +145,62 @@ class CoarseSearch:
 
     def _match(self, v_pts, v_desc, q_pts, q_desc):
         if v_desc is None or q_desc is None or len(v_desc) < 2 or len(q_desc) < 2:
-            return 0, None
+            return 0, None, None
         pairs = self._matcher.knnMatch(v_desc, q_desc, k=2)
         ratio = self.config.ratio
         good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < ratio * n.distance]
         if len(good) < 3:
-            return len(good), None
+            return len(good), None, None
         src = v_pts[[m.queryIdx for m in good]]
         dst = q_pts[[m.trainIdx for m in good]]
         M, mask = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC,
                                               ransacReprojThreshold=3.0, maxIters=500)
         if M is None:
-            return 0, None
-        return int(mask.sum()), M
+            return 0, None, (src, dst)
+        return int(mask.sum()), M, (src, dst)
+
+    def _pnp(self, i: int, cam: Camera, src: np.ndarray, dst: np.ndarray, v_shape, q_shape,
+             w: int, h: int) -> tuple[Camera, int] | None:
+        """A start from PnP + RANSAC: view ``i``'s matched points ``src`` (its SIFT image's
+        pixels) at their rendered depth, against the query's ``dst``; None if it fails or
+        lands far from the view (more than 0.6 rad, or a distance off by the scale limit)."""
+        view_cam = self.views[i].camera
+        if i not in self._depths:
+            self._depths[i] = self._depth_of(i).detach().cpu().numpy()
+        depth = self._depths[i]
+        uv = src * (view_cam.width / v_shape[1])
+        col = np.clip(np.round(uv[:, 0] - 0.5).astype(int), 0, depth.shape[1] - 1)
+        row = np.clip(np.round(uv[:, 1] - 0.5).astype(int), 0, depth.shape[0] - 1)
+        z = depth[row, col]
+        ok = z > 0
+        if int(ok.sum()) < max(6, self.config.min_inliers):
+            return None
+        xc = np.stack([(uv[ok, 0] - view_cam.cx) / view_cam.fx * z[ok],
+                       (uv[ok, 1] - view_cam.cy) / view_cam.fy * z[ok], z[ok]], 1)
+        c2w = torch.linalg.inv(view_cam.world_to_cam.double()).numpy()
+        xw = xc @ c2w[:3, :3].T + c2w[:3, 3]
+        qk = dst[ok] * (w / q_shape[1])
+        K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]], dtype=np.float64)
+        found, rvec, tvec, inl = cv2.solvePnPRansac(
+            xw.astype(np.float64), qk.astype(np.float64), K, None, iterationsCount=300,
+            reprojectionError=self.config.pnp_error_px, flags=cv2.SOLVEPNP_EPNP)
+        if not found or inl is None or len(inl) < 6:
+            return None
+        idx = inl[:, 0]
+        _, rvec, tvec = cv2.solvePnP(xw[idx], qk[idx].astype(np.float64), K, None, rvec, tvec,
+                                     useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        w2c = np.eye(4)
+        w2c[:3, :3] = cv2.Rodrigues(rvec)[0]
+        w2c[:3, 3] = tvec[:, 0]
+        w2c_t = torch.from_numpy(w2c)
+        ref = view_cam.world_to_cam.double()
+        turn = float(torch.arccos(((torch.trace(w2c_t[:3, :3] @ ref[:3, :3].T) - 1) / 2)
+                                  .clamp(-1, 1)))
+        d_new, d_ref = float(w2c_t[2, 3]), float(ref[2, 3])
+        limit = self.config.max_scale_change
+        if turn > 0.6 or not (d_ref / limit <= d_new <= d_ref * limit):
+            return None
+        return cam.with_pose(w2c_t.to(cam.world_to_cam.dtype)), len(idx)
 
     def _corrected(self, cam: Camera, M: np.ndarray, v_shape, q_shape, w: int, h: int):
         """Camera whose image is the training view moved by the similarity ``M``."""

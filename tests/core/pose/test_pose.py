@@ -8,7 +8,7 @@ from core.anomaly import Detector
 from core.geometry import Camera
 from core.geometry.se3 import pose_errors, se3_exp
 from core.io.images import resize_image
-from core.pose import RefineConfig, refine
+from core.pose import CoarseSearch, RefineConfig, refine
 from core.pose.lm import Level, cloud_at_scale, irls_weights, robust_cost
 from core.splat import GaussianCloud, render
 
@@ -161,6 +161,24 @@ def test_coarse_search_finds_the_training_view(tiny_model):
         assert hyps[0].view_index == k
         rot, trans = pose_errors(hyps[0].camera.cam_to_world, view.camera.cam_to_world)
         assert rot < 0.02 and trans < 0.05
+
+
+def test_pnp_starts_lie_closer_to_held_out_views_than_their_training_views(tiny_model):
+    det = Detector.load(tiny_model)
+    plain = det.coarse
+    assert not plain.config.pnp  # the default
+    lifted = CoarseSearch(plain.views, plain.descriptors, plain.extractor,
+                          replace(plain.config, pnp=True), depth_of=det.view_depth)
+    errors = {"plain": [], "pnp": []}
+    for view in det.model.holdout_views:
+        for name, search in (("plain", plain), ("pnp", lifted)):
+            best = min(pose_errors(h.camera.cam_to_world, view.camera.cam_to_world)[0]
+                       for h in search.search(view.image))
+            errors[name].append(best)
+    # held-out views lie between training views: the nearest is 0.1-0.3 rad away, and the
+    # 3D points of its render give the query's own pose
+    assert sum(errors["pnp"]) < 0.5 * sum(errors["plain"]), errors
+    assert min(errors["pnp"]) < 0.03, errors
 
 
 def test_detector_pose_on_a_held_out_view(tiny_model):
