@@ -165,10 +165,10 @@ class Detector:
         if descriptors is None or descriptors.shape[0] != len(model.train_views):
             descriptors = CoarseSearch.describe(model.train_views, self.extractor)
             model.extras["descriptors"] = descriptors
-        self.background = torch.ones(3, device=self.device)
         self.coarse = CoarseSearch(model.train_views, descriptors, self.extractor,
                                    self.config.coarse, depth_of=self.view_depth)
         self._coarse_lock = threading.Lock()
+        self.background = torch.ones(3, device=self.device)
         cam = model.train_views[0].camera
         self.working_size = (cam.width, cam.height)
         self.plate: Tensor | None = None

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from ..geometry.camera import Camera
+from ..geometry.se3 import invert_rigid, pose_errors
 from ..io.images import to_uint8
 from ..io.views import View
 
@@ -133,7 +134,7 @@ class CoarseSearch:
                 # pixel coordinates of the SIFT images -> the query's resolution
                 cam, corrected = self._corrected(cam, M, v_shape, q_shape, w, h)
             if cfg.pnp and self._depth_of is not None and pairs is not None:
-                solved = self._pnp(i, cam, *pairs, v_shape, q_shape, w, h)
+                solved = self._pnp(i, cam, *pairs, v_shape, q_shape, w)
                 if solved is not None and solved[1] >= cfg.min_inliers:
                     cam, inliers, corrected = solved[0], solved[1], True
             hyps.append(Hypothesis(cam, i, float(sims[i]), inliers, corrected))
@@ -160,7 +161,7 @@ class CoarseSearch:
         return int(mask.sum()), M, (src, dst)
 
     def _pnp(self, i: int, cam: Camera, src: np.ndarray, dst: np.ndarray, v_shape, q_shape,
-             w: int, h: int) -> tuple[Camera, int] | None:
+             w: int) -> tuple[Camera, int] | None:
         """A start from PnP + RANSAC: view ``i``'s matched points ``src`` (its SIFT image's
         pixels) at their rendered depth, against the query's ``dst``; None if it fails or
         lands far from the view (more than 0.6 rad, or a distance off by the scale limit)."""
@@ -177,7 +178,9 @@ class CoarseSearch:
             return None
         xc = np.stack([(uv[ok, 0] - view_cam.cx) / view_cam.fx * z[ok],
                        (uv[ok, 1] - view_cam.cy) / view_cam.fy * z[ok], z[ok]], 1)
-        c2w = torch.linalg.inv(view_cam.world_to_cam.double()).numpy()
+        # double precision throughout (Camera.K and .cam_to_world are float32): RANSAC's
+        # inlier decisions at the 3 px bound change with the last bits
+        c2w = torch.linalg.inv(view_cam.world_to_cam.double()).cpu().numpy()
         xw = xc @ c2w[:3, :3].T + c2w[:3, 3]
         qk = dst[ok] * (w / q_shape[1])
         K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]], dtype=np.float64)
@@ -193,10 +196,8 @@ class CoarseSearch:
         w2c[:3, :3] = cv2.Rodrigues(rvec)[0]
         w2c[:3, 3] = tvec[:, 0]
         w2c_t = torch.from_numpy(w2c)
-        ref = view_cam.world_to_cam.double()
-        turn = float(torch.arccos(((torch.trace(w2c_t[:3, :3] @ ref[:3, :3].T) - 1) / 2)
-                                  .clamp(-1, 1)))
-        d_new, d_ref = float(w2c_t[2, 3]), float(ref[2, 3])
+        turn = pose_errors(invert_rigid(w2c_t), torch.from_numpy(c2w))[0]
+        d_new, d_ref = float(w2c_t[2, 3]), float(view_cam.world_to_cam[2, 3])
         limit = self.config.max_scale_change
         if turn > 0.6 or not (d_ref / limit <= d_new <= d_ref * limit):
             return None
