@@ -3,7 +3,8 @@
 Before scoring, the query's part pixels are mapped onto the render's exposure by an affine
 map per channel, ``query ~ gain * render + offset``, fitted by least squares on the pixels
 where both show the part and agree (iteratively: pixels whose residual is over 3 robust
-sigmas, such as a defect, are dropped, twice). A global change of brightness, contrast or
+sigmas, such as a defect, are dropped; the first time against no change at all, then
+against each fit, up to three fits). A global change of brightness, contrast or
 white balance is removed; a local stain is not (too few pixels to move the fit, and they are
 dropped as outliers). The correction is reported with every result.
 """
@@ -59,15 +60,22 @@ def fit_exposure(query: Tensor, rendered: Tensor, region: Tensor) -> Exposure:
     keep = region.clone()
     if int(keep.sum()) < MIN_PIXELS:
         return Exposure.identity(query.device)
-    for _ in range(3):
-        gain, offset = fit_affine(rendered[:, keep], query[:, keep])
+    # the first outliers are judged against no change at all: a defect that covers a large
+    # share of a small part would otherwise drag the first least-squares fit so far that
+    # the good pixels look like the outliers
+    gain, offset = torch.ones(3, device=query.device), torch.zeros(3, device=query.device)
+    for step in range(4):
         resid = (query - gain[:, None, None] * rendered - offset[:, None, None]).abs().amax(0)
         r = resid[keep]
         mad = (r - r.median()).abs().median()
         new = region & (resid <= r.median() + 3 * 1.4826 * mad.clamp_min(0.005))
-        if int(new.sum()) < MIN_PIXELS or torch.equal(new, keep):
+        if int(new.sum()) >= MIN_PIXELS:
+            if step > 0 and torch.equal(new, keep):
+                break
+            keep = new
+        elif step > 0:
             break
-        keep = new
+        gain, offset = fit_affine(rendered[:, keep], query[:, keep])
     if ((gain - 1).abs() > MAX_GAIN_CHANGE).any():
         return Exposure.identity(query.device)
     shown = rendered[:, keep]

@@ -53,3 +53,18 @@ def test_a_real_change_fits_better_once_corrected_and_a_wrong_correction_does_no
     assert correction_fits_better(darker, correct(darker, e, part), render)
     # the same correction applied to a photo whose exposure did not change makes it worse
     assert not correction_fits_better(render, correct(render, e, part), render)
+
+
+@pytest.mark.parametrize("change", [1.0, 0.8])
+def test_a_defect_over_a_third_of_a_small_part_does_not_drag_the_fit(change):
+    """At 40 px a part shows some 150 pixels, and an 8 x 8 px stain is a third of them. A
+    first least-squares fit over all of them was dragged so far that the part's good pixels
+    were dropped as the outliers: a good grey corrected to a gain of 0.53 in red, and the
+    comparison found only 12 % of the pixels agreeing."""
+    g = torch.Generator().manual_seed(3)
+    render = 0.4 + 0.3 * torch.rand(3, 12, 12, generator=g)
+    query = change * render
+    query[:, :7, :7] = torch.tensor([1.0, 0.0, 1.0])[:, None, None]
+    e = fit_exposure(query, render, torch.ones(12, 12, dtype=torch.bool))
+    assert torch.allclose(e.gain, torch.full((3,), change), atol=0.02)
+    assert e.offset.abs().max() < 0.02 and e.pixels == 144 - 49
