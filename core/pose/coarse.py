@@ -14,8 +14,9 @@
    RANSAC (OpenCV EPnP, then an iterative polish on the inliers), a full 6-DoF start that
    also corrects the out-of-plane offset between the query and the nearest training view.
    It replaces the similarity's start where it has at least ``min_inliers`` inliers and
-   lands near the view. On lego's val views the best start came 0.026 rad from the truth
-   instead of 0.26 (docs/RESULTS.md, fifteenth session). An option, off by default.
+   lands near the view, for queries of at least ``pnp_min_side`` px. On lego's val views
+   the best start came 0.026 rad from the truth instead of 0.26 (docs/RESULTS.md,
+   fifteenth and sixteenth sessions).
 
 The ``hypotheses`` best starting cameras are returned for refinement to choose among.
 """
@@ -50,11 +51,13 @@ class CoarseConfig:
     min_inliers: int = 8  # below this a match gives no correction
     max_scale_change: float = 1.6
     # a full 6-DoF start from the matches: the training view's SIFT points lifted to 3D by
-    # its rendered depth, then PnP + RANSAC on the query's points (needs a depth source).
-    # Off by default: it raised the coarse hit rate on every class measured (lego 15 ->
-    # 100 %) without changing the final poses there, but on the 40 px test model a large
-    # painted defect then ended at a pose too poor to judge ("uncertain"; fifteenth session)
-    pnp: bool = False
+    # its rendered depth, then PnP + RANSAC on the query's points (needs a depth source;
+    # without one, or with False, the similarity's start alone), for queries whose longer
+    # side is at least pnp_min_side: on the 64 px tuning classes it raised the coarse hit
+    # rate but moved one class's calibrated threshold up, F1 0.61 -> 0.54 (sixteenth
+    # session); at 128 and 200 px the detection figures were unchanged
+    pnp: bool = True
+    pnp_min_side: int = 128
     pnp_error_px: float = 3.0  # RANSAC reprojection error, query pixels
 
 
@@ -124,6 +127,7 @@ class CoarseSearch:
         sims = self.descriptors @ qdesc
         order = torch.argsort(sims, descending=True)[: cfg.top_k].tolist()
         q_pts, q_desc, q_shape = self._features(query)
+        lift = cfg.pnp and self._depth_of is not None and max(h, w) >= cfg.pnp_min_side
         hyps = []
         for i in order:
             cam = self.views[i].camera.scaled(w, h)
@@ -133,7 +137,7 @@ class CoarseSearch:
             if M is not None and inliers >= cfg.min_inliers:
                 # pixel coordinates of the SIFT images -> the query's resolution
                 cam, corrected = self._corrected(cam, M, v_shape, q_shape, w, h)
-            if cfg.pnp and self._depth_of is not None and pairs is not None:
+            if lift and pairs is not None:
                 solved = self._pnp(i, cam, *pairs, v_shape, q_shape, w)
                 if solved is not None and solved[1] >= cfg.min_inliers:
                     cam, inliers, corrected = solved[0], solved[1], True

@@ -166,9 +166,9 @@ def test_coarse_search_finds_the_training_view(tiny_model):
 def test_pnp_starts_lie_closer_to_held_out_views_than_their_training_views(tiny_model):
     det = Detector.load(tiny_model)
     plain = det.coarse
-    assert not plain.config.pnp  # the default
+    assert plain.config.pnp and plain.config.pnp_min_side > 40  # off at the test's 40 px
     lifted = CoarseSearch(plain.views, plain.descriptors, plain.extractor,
-                          replace(plain.config, pnp=True), depth_of=det.view_depth)
+                          replace(plain.config, pnp_min_side=0), depth_of=det.view_depth)
     errors = {"plain": [], "pnp": []}
     for view in det.model.holdout_views:
         for name, search in (("plain", plain), ("pnp", lifted)):
