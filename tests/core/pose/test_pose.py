@@ -169,8 +169,13 @@ def test_pnp_starts_lie_closer_to_held_out_views_than_their_training_views(tiny_
     assert plain.config.pnp and plain.config.pnp_min_side > 40  # off at the test's 40 px
     lifted = CoarseSearch(plain.views, plain.descriptors, plain.extractor,
                           replace(plain.config, pnp_min_side=0), depth_of=det.view_depth)
+    unlifted = CoarseSearch(plain.views, plain.descriptors, plain.extractor,
+                            replace(plain.config, pnp=False), depth_of=det.view_depth)
     errors = {"plain": [], "pnp": []}
     for view in det.model.holdout_views:
+        starts = [h.camera.world_to_cam for h in plain.search(view.image)]
+        assert all(torch.equal(a, h.camera.world_to_cam)  # below pnp_min_side: no PnP
+                   for a, h in zip(starts, unlifted.search(view.image), strict=True))
         for name, search in (("plain", plain), ("pnp", lifted)):
             best = min(pose_errors(h.camera.cam_to_world, view.camera.cam_to_world)[0]
                        for h in search.search(view.image))
