@@ -1,7 +1,7 @@
 # ruff: noqa: E501  (a measurement script of a closing note)
 """eval-pose of one model under coarse-search / refinement variants, one after another on the
 same queries. A variant is ``name:key=value,...`` with keys ``k`` (retrieval candidates
-confirmed, CoarseConfig.top_k), ``h`` (hypotheses), ``fin`` (RefineConfig.finalists),
+confirmed, CoarseConfig.top_k), ``h`` (hypotheses), ``pnp`` (CoarseConfig.pnp, 0 or 1), ``fin`` (RefineConfig.finalists),
 ``screen`` (RefineConfig.screen_iterations), ``ofl`` (RefineConfig.outlier_from_level),
 ``levels``, ``its``, ``blur``, ``jac`` (RefineConfig's per-level tuples, ``/``-separated), ``tol``
 (RefineConfig.tolerance), ``mindec`` (RefineConfig.min_decrease), ``rob`` (RefineConfig.robust_scale), ``robl``

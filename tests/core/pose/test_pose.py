@@ -173,13 +173,12 @@ def test_pnp_starts_lie_closer_to_held_out_views_than_their_training_views(tiny_
                             replace(plain.config, pnp=False), depth_of=det.view_depth)
     errors = {"plain": [], "pnp": []}
     for view in det.model.holdout_views:
-        starts = [h.camera.world_to_cam for h in plain.search(view.image)]
-        assert all(torch.equal(a, h.camera.world_to_cam)  # below pnp_min_side: no PnP
-                   for a, h in zip(starts, unlifted.search(view.image), strict=True))
-        for name, search in (("plain", plain), ("pnp", lifted)):
-            best = min(pose_errors(h.camera.cam_to_world, view.camera.cam_to_world)[0]
-                       for h in search.search(view.image))
-            errors[name].append(best)
+        starts = {"plain": plain.search(view.image), "pnp": lifted.search(view.image)}
+        assert all(torch.equal(a.camera.world_to_cam, b.camera.world_to_cam)  # no PnP below
+                   for a, b in zip(starts["plain"], unlifted.search(view.image), strict=True))
+        for name, hyps in starts.items():
+            errors[name].append(min(pose_errors(h.camera.cam_to_world,
+                                                view.camera.cam_to_world)[0] for h in hyps))
     # held-out views lie between training views: the nearest is 0.1-0.3 rad away, and the
     # 3D points of its render give the query's own pose
     assert sum(errors["pnp"]) < 0.5 * sum(errors["plain"]), errors
