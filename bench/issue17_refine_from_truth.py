@@ -21,8 +21,8 @@ from core.anomaly import Detector
 from core.anomaly.detect import pose_agreement
 from core.evaluation.evaluate import pose_errors
 from core.io.layouts import load_test_items
-from core.pose.refine import refine
 from core.pose import PoseResult
+from core.pose.refine import refine
 from core.splat import photometric_loss, render
 
 torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 2)))
