@@ -243,6 +243,9 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         detector.model.extras[NORMAL_ERROR] = field.cpu()
 
     cal["uncertain_below"] = uncertain_below
+    # the pseudo-defects are located as the line's photos will be: a pose below this level
+    # gets the detector's second look (DetectConfig.turn_when_uncertain)
+    detector.uncertain_below = uncertain_below
     defects = []
     cloud = detector.cloud.to("cpu")
     # pseudo-defects, for the expected recall and the report always; round by round, so that

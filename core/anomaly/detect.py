@@ -29,6 +29,7 @@ from ..io.foreground import isolate
 from ..io.images import decode_image, resize_image
 from ..io.model_dir import ProductModel
 from ..pose import CoarseConfig, CoarseSearch, PoseResult, RefineConfig, refine
+from ..pose.long_axis import turn_about_long_axis
 from ..splat.raster import render
 from .exposure import Exposure, correct, correction_fits_better, fit_exposure, part_pixels
 from .features import FeatureExtractor
@@ -57,6 +58,10 @@ class DetectConfig:
     # also lowers the photometric loss at the pose found: the pose is refined again on the
     # corrected query (a darker part pulls the photometric fit off the pose)
     rerefine_drift: float = 0.04
+    # where the pose agreement is below the calibrated uncertain level, try turns of the pose
+    # about the part's long axis (core.pose.long_axis: a missing piece pulls a thin part's
+    # pose round it) and keep a better one
+    turn_when_uncertain: bool = True
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
     def __post_init__(self) -> None:
@@ -301,10 +306,21 @@ class Detector:
         off a synthetic render's shading, with no lighting change, does not, and refining on
         it moved lego's poses off; docs/RESULTS.md) or its background was taken away (``raw`` given:
         the isolated part may have holes where it looks like the station), the pose is
-        refined once more on the compared query, from the pose found."""
+        refined once more on the compared query, from the pose found. Where the pose
+        agreement then stays below the calibrated uncertain level (``turn_when_uncertain``),
+        turns of the pose about the part's long axis are tried (:mod:`core.pose.long_axis`;
+        ``timings["turn"]``)."""
         pose, timings = self.estimate_pose(query)
-        t0 = time.perf_counter()
-        c = self.compare(query, pose, query_alpha, raw)
+        timings["score"] = 0.0
+
+        def compared(p: PoseResult) -> Comparison:
+            t = time.perf_counter()
+            out = self.compare(query, p, query_alpha, raw)
+            timings["score"] = time.perf_counter() - t  # the comparison kept
+            return out
+
+        c = compared(pose)
+        target = query  # what the pose was last refined on
         if raw is not None or (c.exposure.drift > self.config.rerefine_drift
                                and correction_fits_better(query, c.query, c.rendered)):
             t1 = time.perf_counter()
@@ -312,11 +328,17 @@ class Detector:
             again = refine(self.cloud, [start], c.query, self.config.refine, self.background)
             again.diagnostics = pose.diagnostics
             again.renders += pose.renders
-            pose = again
+            pose, target = again, c.query
             timings["rerefine"] = time.perf_counter() - t1
-            t0 = time.perf_counter()
-            c = self.compare(query, pose, query_alpha, raw)
-        timings["score"] = time.perf_counter() - t0
+            c = compared(pose)
+        if (self.config.turn_when_uncertain and self.uncertain_below is not None
+                and pose_agreement(c.query, c.rendered) < self.uncertain_below):
+            t1 = time.perf_counter()
+            pose = turn_about_long_axis(self.cloud, self.pose_camera(pose), pose, target,
+                                        self.config.refine, self.background)
+            timings["turn"] = time.perf_counter() - t1
+            if pose.diagnostics.turn_rad is not None:
+                c = compared(pose)
         return pose, c, timings
 
     @torch.no_grad()

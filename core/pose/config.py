@@ -45,6 +45,10 @@ class RefineConfig:
     jacobians: tuple[str, ...] = ("flow", "flow", "fd", "fd")
     min_decrease: float = 1e-4  # stop a level when the cost falls by less than this share
     blur_sigma: tuple[float, ...] = (1.0, 0.8, 0.5, 0.0)  # pixels, per level
+    # turns of a refined pose about the part's long axis, tried where the detector does not
+    # trust the pose (core.pose.long_axis), and the brief refinement of each (LM steps)
+    turn_angles: tuple[float, ...] = (-0.4, -0.3, -0.2, -0.1, 0.1, 0.2, 0.3, 0.4)
+    turn_iterations: int = 5
 
     def __post_init__(self) -> None:
         if self.method not in ("lm", "paper"):
@@ -60,6 +64,8 @@ class RefineConfig:
                 == len(self.jacobians)):
             raise ValueError("levels, iterations, blur_sigma and jacobians need one entry per "
                              "level")
+        if self.turn_iterations < 1:
+            raise ValueError(f"turn_iterations must be at least 1, got {self.turn_iterations}")
         bad = set(self.jacobians) - {"flow", "fd"}
         if bad:
             raise ValueError(f"unknown Jacobian {sorted(bad)}: 'flow' or 'fd'")

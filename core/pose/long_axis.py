@@ -1,0 +1,103 @@
+"""A second look for thin parts: the refined pose turned about the part's long axis.
+
+A thin part (a bar, a shaft) looks nearly the same turned a little about its long axis. At
+the coarse levels, where nothing is masked, a defect such as a missing piece pulls the pose
+0.15-0.4 rad round that axis. The working-size levels then polish the wrong turn, although
+with the defect masked the truth costs 4-17 times less there (docs/RESULTS.md, seventeenth
+session).
+
+:func:`turn_about_long_axis` turns the refined pose by each of
+``RefineConfig.turn_angles`` about the long axis. That axis is the largest principal axis of
+the Gaussians' opacity-weighted means, through their weighted centroid, in world
+coordinates. Each turn is refined briefly at the first working-size level
+(``turn_iterations`` flow-Jacobian steps, defect blobs masked, Cauchy residual). The one
+with the lowest photometric loss is refined through the working-size levels. It is kept
+where its photometric loss is below the refined pose's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+from torch import Tensor
+
+from ..geometry.camera import Camera
+from ..splat import photometric_loss, render
+from ..splat.cloud import GaussianCloud
+from .config import RefineConfig
+from .lm import levels_for, refine_lm
+from .results import PoseResult
+
+
+def long_axis(cloud: GaussianCloud) -> tuple[Tensor, Tensor]:
+    """(centroid ``[3]``, unit long axis ``[3]``) of the cloud in world coordinates: the
+    opacity-weighted mean of the Gaussians' centres and the eigenvector of their weighted
+    covariance with the largest eigenvalue (float64)."""
+    means = cloud.means.detach().double()
+    w = cloud.opacities.detach().double().reshape(-1)
+    centre = (means * w[:, None]).sum(0) / w.sum().clamp_min(1e-12)
+    d = means - centre
+    cov = (d * w[:, None]).T @ d / w.sum().clamp_min(1e-12)
+    return centre, torch.linalg.eigh(cov)[1][:, -1]
+
+
+def turned(world_to_cam: Tensor, centre: Tensor, axis: Tensor, angle: float) -> Tensor:
+    """``world_to_cam [4, 4]`` of a camera that sees the part turned by ``angle`` rad about
+    ``axis`` (unit, through ``centre``): the part's motion applied before the camera."""
+    a, c = axis.detach().double().cpu(), centre.detach().double().cpu()
+    k = torch.zeros(3, 3, dtype=torch.float64)
+    k[0, 1], k[0, 2], k[1, 2] = -a[2], a[1], -a[0]
+    rot = torch.linalg.matrix_exp(angle * (k - k.T))
+    motion = torch.eye(4, dtype=torch.float64)
+    motion[:3, :3], motion[:3, 3] = rot, c - rot @ c
+    return (world_to_cam.detach().double().cpu() @ motion).to(world_to_cam)
+
+
+def working_levels(config: RefineConfig, side: int) -> list[tuple[int, int, float, str]]:
+    """The levels (side, iterations, blur, Jacobian) from which defect blobs are masked,
+    clamped to a query of longer side ``side``; empty when none are (no mask, or a query so
+    small that the masked levels are clamped away)."""
+    if config.outlier_from_level is None:
+        return []
+    return levels_for(config, side)[config.outlier_from_level:]
+
+
+def turn_about_long_axis(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
+                         query: Tensor, config: RefineConfig,
+                         background: Tensor | None = None) -> PoseResult:
+    """``pose`` (of ``query [3, H, W]``; ``camera``: the query's camera at that pose) or a
+    turn of it about the cloud's long axis, refined, whichever has the lower photometric
+    loss (:mod:`core.pose.long_axis`). The result counts every render of the search; its
+    ``diagnostics`` are ``pose``'s with ``turn_rad`` set when a turn is kept."""
+    levels = working_levels(config, max(camera.width, camera.height))
+    if not levels or not config.turn_angles:
+        return pose
+    background = background if background is not None else torch.ones(3, device=cloud.device)
+    query = query.to(cloud.device)
+    side, _, sigma, _ = levels[0]
+    masked = replace(config, outlier_from_level=0, robust_from_level=0)
+    quick = replace(masked, levels=(side,), iterations=(config.turn_iterations,),
+                    blur_sigma=(sigma,), jacobians=("flow",))
+    full = replace(masked, levels=tuple(lv[0] for lv in levels),
+                   iterations=tuple(lv[1] for lv in levels),
+                   blur_sigma=tuple(lv[2] for lv in levels),
+                   jacobians=tuple(lv[3] for lv in levels))
+    centre, axis = long_axis(cloud)
+    with torch.no_grad():
+        base = float(photometric_loss(render(cloud, camera.with_pose(pose.world_to_cam),
+                                             background).image, query))
+    renders, best = 1, None
+    for angle in config.turn_angles:
+        start = camera.with_pose(turned(pose.world_to_cam, centre, axis, angle))
+        r = refine_lm(cloud, [start], query, quick, background)
+        renders += r.renders
+        if best is None or r.loss < best[1].loss:
+            best = (angle, r)
+    angle, brief = best
+    final = refine_lm(cloud, [camera.with_pose(brief.world_to_cam)], query, full, background)
+    renders += final.renders
+    if not final.loss < base:
+        return replace(pose, renders=pose.renders + renders)
+    return replace(final, renders=pose.renders + renders, hypothesis=pose.hypothesis,
+                   diagnostics=replace(pose.diagnostics, turn_rad=float(angle)))

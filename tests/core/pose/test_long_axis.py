@@ -1,0 +1,111 @@
+import math
+
+import pytest
+import torch
+
+import core.anomaly.detect as detect_module
+from core.anomaly import Detector
+from core.anomaly.detect import DetectConfig
+from core.geometry import Camera
+from core.geometry.se3 import pose_errors
+from core.pose import PoseResult, RefineConfig, refine
+from core.pose.long_axis import long_axis, turn_about_long_axis, turned, working_levels
+from core.splat import GaussianCloud, render
+
+
+def bar_cloud(seed=0):
+    """A grey bar 2.0 x 0.3 x 0.3 along x with a row of dark studs on top (they show how
+    far it is turned about its long axis)."""
+    g = torch.Generator().manual_seed(seed)
+    n = 3000
+    u = torch.rand(n, 3, generator=g) - 0.5
+    face = torch.randint(0, 3, (n,), generator=g)
+    u[torch.arange(n), face] = torch.where(torch.rand(n, generator=g) < 0.5, -0.5, 0.5)
+    box = u * torch.tensor([2.0, 0.3, 0.3])
+    studs = torch.stack([torch.linspace(-0.85, 0.85, 8), torch.zeros(8), torch.full((8,), 0.19)], 1)
+    knobs = (studs[:, None] + 0.035 * torch.randn(8, 60, 3, generator=g)).reshape(-1, 3)
+    rgb = torch.cat([torch.full((n, 3), 0.45), torch.full((len(knobs), 3), 0.1)])
+    return GaussianCloud.from_points(torch.cat([box, knobs]), rgb, 0.03, opacity=0.9)
+
+
+def short_config():
+    """Three levels, one LM step at each working-size level, two per turn."""
+    return RefineConfig(levels=(32, 64, 64), iterations=(8, 1, 1), blur_sigma=(1.0, 0.5, 0.0),
+                        jacobians=("flow", "fd", "fd"), outlier_from_level=1, turn_iterations=2)
+
+
+def bar_case():
+    cloud = bar_cloud()
+    truth = Camera.look_at([0.8, -3.5, 1.2], [0, 0, 0], [0, 0, 1], math.radians(40), 64, 64)
+    with torch.no_grad():
+        query = render(cloud, truth).image
+    return cloud, truth, query
+
+
+def test_the_long_axis_is_the_bar_s_length_through_its_middle():
+    centre, axis = long_axis(bar_cloud())
+    assert abs(float(axis[0])) > 0.999
+    assert float(centre.norm()) < 0.05
+    # a turn moves no point of the axis
+    w2c = torch.eye(4)
+    w2c[2, 3] = 4.0
+    on_axis = torch.cat([centre + 0.7 * axis, torch.ones(1, dtype=torch.float64)])
+    moved = turned(w2c, centre, axis, 0.3).double() @ on_axis
+    assert torch.allclose(moved, w2c.double() @ on_axis, atol=1e-5)
+
+
+@pytest.mark.parametrize("roll", [0.25, -0.35])
+def test_a_turn_about_the_long_axis_undoes_a_roll_the_working_levels_cannot(roll):
+    """With one LM step per working-size level, refining a pose rolled about the bar's long
+    axis leaves it 0.09-0.11 rad off; the turns search round the axis and end at the truth."""
+    cloud, truth, query = bar_case()
+    config = short_config()
+    centre, axis = long_axis(cloud)
+    rolled = truth.with_pose(turned(truth.world_to_cam, centre, axis, roll))
+    local = refine(cloud, [rolled], query, RefineConfig(
+        levels=(64, 64), iterations=(1, 1), blur_sigma=(0.5, 0.0), jacobians=("fd", "fd"),
+        outlier_from_level=0))
+    assert pose_errors(local.cam_to_world, truth.cam_to_world)[0] > 0.05
+    better = turn_about_long_axis(cloud, truth, local, query, config)
+    rot, trans = pose_errors(better.cam_to_world, truth.cam_to_world)
+    assert rot < 2e-3 and trans < 1e-2, (rot, trans)
+    assert better.diagnostics.turn_rad is not None and better.loss < local.loss
+    assert better.renders > local.renders + len(config.turn_angles)
+
+
+def test_a_right_pose_is_kept():
+    cloud, truth, query = bar_case()
+    right = PoseResult(truth.world_to_cam, 0.0, 10, True)
+    kept = turn_about_long_axis(cloud, truth, right, query, short_config())
+    assert kept.diagnostics.turn_rad is None
+    assert torch.equal(kept.world_to_cam, right.world_to_cam)
+    assert kept.renders > right.renders  # the search is counted
+
+
+def test_no_turn_without_masked_working_levels():
+    """Below the masked levels' size (or with no mask) there is no level to judge a turn at."""
+    assert working_levels(RefineConfig(), 64) == []
+    assert working_levels(RefineConfig(outlier_from_level=None), 128) == []
+    assert [lv[0] for lv in working_levels(RefineConfig(), 128)] == [128, 128]
+    cloud, truth, query = bar_case()
+    right = PoseResult(truth.world_to_cam, 0.0, 10, True)
+    assert turn_about_long_axis(cloud, truth, right, query, RefineConfig()) is right
+
+
+def test_the_detector_turns_only_a_pose_it_does_not_trust(tiny_model, monkeypatch):
+    calls = []
+
+    def record(cloud, camera, pose, query, config, background=None):
+        calls.append(pose)
+        return pose
+
+    monkeypatch.setattr(detect_module, "turn_about_long_axis", record)
+    view = Detector.load(tiny_model).model.holdout_views[1]
+    for trust, config, expected in ((1.01, None, 1), (0.0, None, 0),
+                                    (1.01, DetectConfig(turn_when_uncertain=False), 0)):
+        det = Detector.load(tiny_model, config=config)
+        det.uncertain_below = trust
+        calls.clear()
+        _, _, timings = det.locate(det.working_image(view.image))
+        assert len(calls) == expected
+        assert ("turn" in timings) == bool(expected)
