@@ -3,7 +3,7 @@
 A thin part (a bar, a shaft) looks nearly the same turned a little about its long axis. At
 the coarse levels, where nothing is masked, a defect such as a missing piece pulls the pose
 0.15-0.4 rad round that axis. The working-size levels then polish the wrong turn, although
-with the defect masked the truth costs 4-17 times less there (docs/RESULTS.md, seventeenth
+with the defect masked the truth costs 3.6-17 times less there (docs/RESULTS.md, seventeenth
 session).
 
 :func:`turn_about_long_axis` turns the refined pose by each of
@@ -57,8 +57,8 @@ def turned(world_to_cam: Tensor, centre: Tensor, axis: Tensor, angle: float) -> 
 def working_levels(config: RefineConfig, side: int) -> list[tuple[int, int, float, str]]:
     """The levels (side, iterations, blur, Jacobian) from which defect blobs are masked,
     clamped to a query of longer side ``side``; empty when none are (no mask, or a query so
-    small that the masked levels are clamped away)."""
-    if config.outlier_from_level is None:
+    small that the masked levels are clamped away, or the paper's Adam refinement)."""
+    if config.outlier_from_level is None or config.method != "lm":
         return []
     return levels_for(config, side)[config.outlier_from_level:]
 

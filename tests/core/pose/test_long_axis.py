@@ -86,6 +86,7 @@ def test_no_turn_without_masked_working_levels():
     """Below the masked levels' size (or with no mask) there is no level to judge a turn at."""
     assert working_levels(RefineConfig(), 64) == []
     assert working_levels(RefineConfig(outlier_from_level=None), 128) == []
+    assert working_levels(RefineConfig(method="paper"), 128) == []
     assert [lv[0] for lv in working_levels(RefineConfig(), 128)] == [128, 128]
     cloud, truth, query = bar_case()
     right = PoseResult(truth.world_to_cam, 0.0, 10, True)
