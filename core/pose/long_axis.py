@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from ..geometry.camera import Camera
+from ..geometry.se3 import so3_exp
 from ..splat import photometric_loss, render
 from ..splat.cloud import GaussianCloud
 from .config import RefineConfig
@@ -46,9 +47,7 @@ def turned(world_to_cam: Tensor, centre: Tensor, axis: Tensor, angle: float) -> 
     """``world_to_cam [4, 4]`` of a camera that sees the part turned by ``angle`` rad about
     ``axis`` (unit, through ``centre``): the part's motion applied before the camera."""
     a, c = axis.detach().double().cpu(), centre.detach().double().cpu()
-    k = torch.zeros(3, 3, dtype=torch.float64)
-    k[0, 1], k[0, 2], k[1, 2] = -a[2], a[1], -a[0]
-    rot = torch.linalg.matrix_exp(angle * (k - k.T))
+    rot = so3_exp(angle * a)
     motion = torch.eye(4, dtype=torch.float64)
     motion[:3, :3], motion[:3, 3] = rot, c - rot @ c
     return (world_to_cam.detach().double().cpu() @ motion).to(world_to_cam)
