@@ -2,7 +2,7 @@
 """eval-pose of one model under coarse-search / refinement variants, one after another on the
 same queries. A variant is ``name:key=value,...`` with keys ``k`` (retrieval candidates
 confirmed, CoarseConfig.top_k), ``h`` (hypotheses), ``pnp`` (CoarseConfig.pnp, 0 or 1), ``fin`` (RefineConfig.finalists),
-``screen`` (RefineConfig.screen_iterations), ``ofl`` (RefineConfig.outlier_from_level),
+``screen`` (RefineConfig.screen_iterations), ``tfin`` (RefineConfig.turn_finalists), ``ofl`` (RefineConfig.outlier_from_level),
 ``levels``, ``its``, ``blur``, ``jac`` (RefineConfig's per-level tuples, ``/``-separated), ``tol``
 (RefineConfig.tolerance), ``mindec`` (RefineConfig.min_decrease), ``rob`` (RefineConfig.robust_scale), ``robl``
 (RefineConfig.robust_from_level), ``turn`` (DetectConfig.turn_when_uncertain, 0 or 1: turns about the
@@ -29,7 +29,7 @@ torch.set_num_threads(2)
 model, data, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
 base = DetectConfig()
 coarse_keys = {"k": "top_k", "h": "hypotheses", "pnp": "pnp"}
-refine_keys = {"fin": "finalists", "screen": "screen_iterations", "ofl": "outlier_from_level",
+refine_keys = {"fin": "finalists", "tfin": "turn_finalists", "screen": "screen_iterations", "ofl": "outlier_from_level",
                "robl": "robust_from_level"}
 tuple_keys = {"levels": ("levels", int), "its": ("iterations", int),
               "blur": ("blur_sigma", float), "jac": ("jacobians", str)}

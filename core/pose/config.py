@@ -17,7 +17,11 @@ class RefineConfig:
     # longer image side per level, coarse to fine (the last two: the working size, the
     # second without blur); sides above the query's own are clamped to it and merged
     levels: tuple[int, ...] = (32, 64, 128, 128)
-    iterations: tuple[int, ...] = (12, 8, 10, 4)  # most LM iterations per level
+    # most LM iterations per level; a level stops sooner once a step gains less than
+    # min_decrease. The last level's 12 (4 before) let a start left 0.14 rad off by the coarse
+    # levels converge (a thin part's); lego's poses and renders do not change
+    # (docs/RESULTS.md, eighteenth session)
+    iterations: tuple[int, ...] = (12, 8, 10, 12)
     # with several starting poses: iterations of each at the first level (instead of
     # iterations[0]), and how many of the lowest then run the second level
     screen_iterations: int = 3
@@ -46,9 +50,13 @@ class RefineConfig:
     min_decrease: float = 1e-4  # stop a level when the cost falls by less than this share
     blur_sigma: tuple[float, ...] = (1.0, 0.8, 0.5, 0.0)  # pixels, per level
     # turns of a refined pose about the part's long axis, tried where the detector does not
-    # trust the pose (core.pose.long_axis), and the brief refinement of each (LM steps)
+    # trust the pose (core.pose.long_axis); the brief refinements of each (per screen, flow
+    # LM steps at the level before the working size and at the first working-size level,
+    # both masked; 0: that level is skipped), and how many of the lowest after them are
+    # refined through the working-size levels
     turn_angles: tuple[float, ...] = (-0.4, -0.3, -0.2, -0.1, 0.1, 0.2, 0.3, 0.4)
-    turn_iterations: int = 5
+    turn_screens: tuple[tuple[int, int], ...] = ((0, 5), (8, 3))
+    turn_finalists: int = 2
 
     def __post_init__(self) -> None:
         if self.method not in ("lm", "paper"):
@@ -64,8 +72,11 @@ class RefineConfig:
                 == len(self.jacobians)):
             raise ValueError("levels, iterations, blur_sigma and jacobians need one entry per "
                              "level")
-        if self.turn_iterations < 1:
-            raise ValueError(f"turn_iterations must be at least 1, got {self.turn_iterations}")
+        if (any(len(sc) != 2 or min(sc) < 0 or max(sc) < 1 for sc in self.turn_screens)
+                or self.turn_finalists < 1):
+            raise ValueError("each of turn_screens needs two step counts (at least 0, not "
+                             "both 0) and turn_finalists must be at least 1, got "
+                             f"{self.turn_screens} and {self.turn_finalists}")
         bad = set(self.jacobians) - {"flow", "fd"}
         if bad:
             raise ValueError(f"unknown Jacobian {sorted(bad)}: 'flow' or 'fd'")

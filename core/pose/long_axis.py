@@ -9,10 +9,18 @@ session).
 :func:`turn_about_long_axis` turns the refined pose by each of
 ``RefineConfig.turn_angles`` about the long axis. That axis is the largest principal axis of
 the Gaussians' opacity-weighted means, through their weighted centroid, in world
-coordinates. Each turn is refined briefly at the first working-size level
-(``turn_iterations`` flow-Jacobian steps, defect blobs masked, Cauchy residual). The one
-with the lowest photometric loss is refined through the working-size levels. It is kept
-where its photometric loss is below the refined pose's.
+coordinates. Each turn is refined briefly, once per ``turn_screens`` entry (flow-Jacobian
+steps at the level before the working size, then at the first working-size level; defect
+blobs masked, Cauchy residual). Neither screen alone ranks the right turn first on the
+report bar (docs/RESULTS.md, eighteenth session):
+- where the turned starts are still 0.2-0.3 off in translation, five steps at 128 px rank
+  the right turns sixth to eighth; from 64 px they come first, 0.003 rad from the truth;
+- where a turn starts 0.07 rad from the truth, the 64 px steps pull it 0.22 rad away
+  (the missing piece), while the 128 px steps keep it.
+The ``turn_finalists`` lowest of all the screened turns are each refined through the
+working-size levels and the best of them once more (from a turn, one pass can stop at its
+iteration limit short of the basin's floor). That pose is kept where its photometric loss
+is below the refined pose's.
 """
 
 from __future__ import annotations
@@ -74,10 +82,16 @@ def turn_about_long_axis(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
         return pose
     background = background if background is not None else torch.ones(3, device=cloud.device)
     query = query.to(cloud.device)
-    side, _, sigma, _ = levels[0]
+    first = config.outlier_from_level
+    before = levels_for(config, max(camera.width, camera.height))[max(first - 1, 0)]
     masked = replace(config, outlier_from_level=0, robust_from_level=0)
-    quick = replace(masked, levels=(side,), iterations=(config.turn_iterations,),
-                    blur_sigma=(sigma,), jacobians=("flow",))
+    screens = []
+    for steps in config.turn_screens:
+        run = [(lv, n) for lv, n in zip((before, levels[0]), steps) if n > 0]
+        screens.append(replace(masked, levels=tuple(lv[0] for lv, _ in run),
+                               iterations=tuple(n for _, n in run),
+                               blur_sigma=tuple(lv[2] for lv, _ in run),
+                               jacobians=("flow",) * len(run)))
     full = replace(masked, levels=tuple(lv[0] for lv in levels),
                    iterations=tuple(lv[1] for lv in levels),
                    blur_sigma=tuple(lv[2] for lv in levels),
@@ -86,16 +100,23 @@ def turn_about_long_axis(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
     with torch.no_grad():
         base = float(photometric_loss(render(cloud, camera.with_pose(pose.world_to_cam),
                                              background).image, query))
-    renders, best = 1, None
+    renders, briefs = 1, []
     for angle in config.turn_angles:
         start = camera.with_pose(turned(pose.world_to_cam, centre, axis, angle))
-        r = refine_lm(cloud, [start], query, quick, background)
+        for quick in screens:
+            r = refine_lm(cloud, [start], query, quick, background)
+            renders += r.renders
+            briefs.append((r.loss, angle, r))
+    finals = []
+    for _, angle, brief in sorted(briefs, key=lambda b: b[0])[:config.turn_finalists]:
+        r = refine_lm(cloud, [camera.with_pose(brief.world_to_cam)], query, full, background)
         renders += r.renders
-        if best is None or r.loss < best[1].loss:
-            best = (angle, r)
-    angle, brief = best
-    final = refine_lm(cloud, [camera.with_pose(brief.world_to_cam)], query, full, background)
+        finals.append((r.loss, angle, r))
+    _, angle, best = min(finals, key=lambda f: f[0])
+    final = refine_lm(cloud, [camera.with_pose(best.world_to_cam)], query, full, background)
     renders += final.renders
+    if not final.loss < best.loss:
+        final = best
     if not final.loss < base:
         return replace(pose, renders=pose.renders + renders)
     return replace(final, renders=pose.renders + renders, hypothesis=pose.hypothesis,

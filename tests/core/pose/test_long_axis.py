@@ -29,9 +29,11 @@ def bar_cloud(seed=0):
 
 
 def short_config():
-    """Three levels, one LM step at each working-size level, two per turn."""
+    """Three levels, one LM step at each working-size level; a turn's screens: two steps at
+    the working size, and two at 32 px then two at 64 px."""
     return RefineConfig(levels=(32, 64, 64), iterations=(8, 1, 1), blur_sigma=(1.0, 0.5, 0.0),
-                        jacobians=("flow", "fd", "fd"), outlier_from_level=1, turn_iterations=2)
+                        jacobians=("flow", "fd", "fd"), outlier_from_level=1,
+                        turn_screens=((0, 2), (2, 2)))
 
 
 def bar_case():
@@ -71,6 +73,25 @@ def test_a_turn_about_the_long_axis_undoes_a_roll_the_working_levels_cannot(roll
     assert rot < 2e-3 and trans < 1e-2, (rot, trans)
     assert better.diagnostics.turn_rad is not None and better.loss < local.loss
     assert better.renders > local.renders + len(config.turn_angles)
+
+
+@pytest.mark.parametrize("roll", [0.3, -0.3])
+def test_a_roll_with_a_slide_along_the_bar_is_undone(roll):
+    """A pose rolled about the long axis and slid 0.2 along the bar: the turned starts are
+    off in translation too, and the brief step, from below the working size, still finds the
+    right turn (the real bar's case, docs/RESULTS.md, eighteenth session)."""
+    cloud, truth, query = bar_case()
+    centre, axis = long_axis(cloud)
+    w2c = turned(truth.world_to_cam, centre, axis, roll).clone()
+    w2c[0, 3] += 0.2
+    w2c[1, 3] += 0.1
+    local = refine(cloud, [truth.with_pose(w2c)], query, RefineConfig(
+        levels=(64, 64), iterations=(1, 1), blur_sigma=(0.5, 0.0), jacobians=("fd", "fd"),
+        outlier_from_level=0))
+    assert pose_errors(local.cam_to_world, truth.cam_to_world)[0] > 0.2
+    better = turn_about_long_axis(cloud, truth, local, query, short_config())
+    rot, trans = pose_errors(better.cam_to_world, truth.cam_to_world)
+    assert rot < 5e-3 and trans < 1e-2, (rot, trans)
 
 
 def test_a_right_pose_is_kept():
