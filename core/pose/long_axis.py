@@ -14,9 +14,9 @@ steps at the level before the working size, then at the first working-size level
 blobs masked, Cauchy residual). Neither screen alone ranks the right turn first on the
 report bar (docs/RESULTS.md, eighteenth session):
 - where the turned starts are still 0.2-0.3 off in translation, five steps at 128 px rank
-  the right turns sixth to eighth; from 64 px they come first, 0.003 rad from the truth;
+  the right turns third to sixth; from 64 px they come first, 0.003 rad from the truth;
 - where a turn starts 0.07 rad from the truth, the 64 px steps pull it 0.22 rad away
-  (the missing piece), while the 128 px steps keep it.
+  (the missing piece); with the 128 px screen as well, that query ends 0.003 rad off.
 The ``turn_finalists`` lowest of all the screened turns are each refined through the
 working-size levels and the best of them once more (from a turn, one pass can stop at its
 iteration limit short of the basin's floor). That pose is kept where its photometric loss
