@@ -76,10 +76,10 @@ def test_a_turn_about_the_long_axis_undoes_a_roll_the_working_levels_cannot(roll
 
 
 @pytest.mark.parametrize("roll", [0.3, -0.3])
-def test_a_roll_with_a_slide_along_the_bar_is_undone(roll):
-    """A pose rolled about the long axis and slid 0.2 along the bar: the turned starts are
-    off in translation too, and the brief step, from below the working size, still finds the
-    right turn (the real bar's case, docs/RESULTS.md, eighteenth session)."""
+def test_a_roll_with_a_shift_is_undone(roll):
+    """A pose rolled about the long axis and shifted 0.2 / 0.1 along the camera's x / y: the
+    turned starts are off in translation too (the real bar's case, docs/RESULTS.md,
+    eighteenth session), and the screens still find the right turn."""
     cloud, truth, query = bar_case()
     centre, axis = long_axis(cloud)
     w2c = turned(truth.world_to_cam, centre, axis, roll).clone()
