@@ -70,6 +70,15 @@ def working_levels(config: RefineConfig, side: int) -> list[tuple[int, int, floa
     return levels_for(config, side)[config.outlier_from_level:]
 
 
+def _masked_run(masked: RefineConfig, levels: list[tuple[int, int, float, str]]) -> RefineConfig:
+    """``masked`` (masks and Cauchy residual from its first level) run through ``levels``
+    (side, iterations, blur, Jacobian)."""
+    return replace(masked, levels=tuple(lv[0] for lv in levels),
+                   iterations=tuple(lv[1] for lv in levels),
+                   blur_sigma=tuple(lv[2] for lv in levels),
+                   jacobians=tuple(lv[3] for lv in levels))
+
+
 def turn_about_long_axis(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
                          query: Tensor, config: RefineConfig,
                          background: Tensor | None = None) -> PoseResult:
@@ -85,17 +94,10 @@ def turn_about_long_axis(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
     first = config.outlier_from_level
     before = levels_for(config, max(camera.width, camera.height))[max(first - 1, 0)]
     masked = replace(config, outlier_from_level=0, robust_from_level=0)
-    screens = []
-    for steps in config.turn_screens:
-        run = [(lv, n) for lv, n in zip((before, levels[0]), steps) if n > 0]
-        screens.append(replace(masked, levels=tuple(lv[0] for lv, _ in run),
-                               iterations=tuple(n for _, n in run),
-                               blur_sigma=tuple(lv[2] for lv, _ in run),
-                               jacobians=("flow",) * len(run)))
-    full = replace(masked, levels=tuple(lv[0] for lv in levels),
-                   iterations=tuple(lv[1] for lv in levels),
-                   blur_sigma=tuple(lv[2] for lv in levels),
-                   jacobians=tuple(lv[3] for lv in levels))
+    screens = [_masked_run(masked, [(lv[0], n, lv[2], "flow")
+                                    for lv, n in zip((before, levels[0]), steps) if n > 0])
+               for steps in config.turn_screens]
+    full = _masked_run(masked, levels)
     centre, axis = long_axis(cloud)
     with torch.no_grad():
         base = float(photometric_loss(render(cloud, camera.with_pose(pose.world_to_cam),
