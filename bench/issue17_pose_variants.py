@@ -8,7 +8,7 @@ confirmed, CoarseConfig.top_k), ``h`` (hypotheses), ``pnp`` (CoarseConfig.pnp, 0
 (RefineConfig.robust_from_level), ``turn`` (DetectConfig.turn_when_uncertain, 0 or 1: turns about the
 part's long axis where the pose agreement is below the calibrated uncertain level). ``SPLIT=val`` in the
 environment takes a NeRF scene's val split instead of its test split (choices on val,
-figures on test).
+figures on test). ``T`` in the environment: torch threads (default 2; 1 for two jobs side by side).
 
     python bench/issue17_pose_variants.py MODEL CLASS LIMIT [default] [wide:k=16,h=8] [ofl1:ofl=1]
 """
@@ -25,7 +25,7 @@ from core.evaluation import evaluate_pose
 from core.evaluation.evaluate import subset
 from core.io.layouts import load_nerf_test, load_test_items
 
-torch.set_num_threads(2)
+torch.set_num_threads(int(os.environ.get("T", "2")))
 model, data, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
 base = DetectConfig()
 coarse_keys = {"k": "top_k", "h": "hypotheses", "pnp": "pnp"}
