@@ -29,7 +29,7 @@ torch.set_num_threads(int(os.environ.get("T", "2")))
 model, data, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
 base = DetectConfig()
 coarse_keys = {"k": "top_k", "h": "hypotheses", "pnp": "pnp"}
-refine_keys = {"fin": "finalists", "tfin": "turn_finalists", "screen": "screen_iterations", "ofl": "outlier_from_level",
+refine_keys = {"rep": "repeat_unconverged", "fin": "finalists", "tfin": "turn_finalists", "screen": "screen_iterations", "ofl": "outlier_from_level",
                "robl": "robust_from_level"}
 tuple_keys = {"levels": ("levels", int), "its": ("iterations", int),
               "blur": ("blur_sigma", float), "jac": ("jacobians", str)}

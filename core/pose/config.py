@@ -57,6 +57,12 @@ class RefineConfig:
     turn_angles: tuple[float, ...] = (-0.4, -0.3, -0.2, -0.1, 0.1, 0.2, 0.3, 0.4)
     turn_screens: tuple[tuple[int, int], ...] = ((0, 5), (8, 3))
     turn_finalists: int = 2
+    # a refinement whose last level stopped at its iteration limit (not converged) runs the
+    # masked working-size levels again, at most this many times, each with its blobs masked
+    # afresh at the pose reached: on the report bar two such queries went 0.0185 -> 0.0094
+    # and 0.0201 -> 0.0181 rad; lego's poses and renders do not change (docs/RESULTS.md,
+    # nineteenth session)
+    repeat_unconverged: int = 2
 
     def __post_init__(self) -> None:
         if self.method not in ("lm", "paper"):
@@ -72,6 +78,8 @@ class RefineConfig:
                 == len(self.jacobians)):
             raise ValueError("levels, iterations, blur_sigma and jacobians need one entry per "
                              "level")
+        if self.repeat_unconverged < 0:
+            raise ValueError(f"repeat_unconverged must be at least 0, got {self.repeat_unconverged}")
         if (any(len(sc) != 2 or min(sc) < 0 or max(sc) < 1 for sc in self.turn_screens)
                 or self.turn_finalists < 1):
             raise ValueError("each of turn_screens needs two step counts (at least 0, not "

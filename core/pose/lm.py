@@ -330,6 +330,12 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
     best = candidates[0]
     for li in range(next_level, len(levels)):
         advance(best, li, levels[li][1])
+    masked_from = config.outlier_from_level
+    for _ in range(config.repeat_unconverged if masked_from is not None else 0):
+        if best.converged:
+            break
+        for li in range(max(masked_from, next_level), len(levels)):
+            advance(best, li, levels[li][1])
     cam, T, converged = best.camera, best.T, best.converged
     final = cam.world_to_cam @ T
     with torch.no_grad():

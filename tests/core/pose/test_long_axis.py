@@ -58,15 +58,16 @@ def test_the_long_axis_is_the_bar_s_length_through_its_middle():
 
 @pytest.mark.parametrize("roll", [0.25, -0.35])
 def test_a_turn_about_the_long_axis_undoes_a_roll_the_working_levels_cannot(roll):
-    """With one LM step per working-size level, refining a pose rolled about the bar's long
-    axis leaves it 0.09-0.11 rad off; the turns search round the axis and end at the truth."""
+    """With one LM step per working-size level (and no repeat), refining a pose rolled about
+    the bar's long axis leaves it 0.09-0.11 rad off; the turns search round the axis and end
+    at the truth."""
     cloud, truth, query = bar_case()
     config = short_config()
     centre, axis = long_axis(cloud)
     rolled = truth.with_pose(turned(truth.world_to_cam, centre, axis, roll))
     local = refine(cloud, [rolled], query, RefineConfig(
         levels=(64, 64), iterations=(1, 1), blur_sigma=(0.5, 0.0), jacobians=("fd", "fd"),
-        outlier_from_level=0))
+        outlier_from_level=0, repeat_unconverged=0))
     assert pose_errors(local.cam_to_world, truth.cam_to_world)[0] > 0.05
     better = turn_about_long_axis(cloud, truth, local, query, config)
     rot, trans = pose_errors(better.cam_to_world, truth.cam_to_world)
@@ -87,7 +88,7 @@ def test_a_roll_with_a_shift_is_undone(roll):
     w2c[1, 3] += 0.1
     local = refine(cloud, [truth.with_pose(w2c)], query, RefineConfig(
         levels=(64, 64), iterations=(1, 1), blur_sigma=(0.5, 0.0), jacobians=("fd", "fd"),
-        outlier_from_level=0))
+        outlier_from_level=0, repeat_unconverged=0))
     assert pose_errors(local.cam_to_world, truth.cam_to_world)[0] > 0.2
     better = turn_about_long_axis(cloud, truth, local, query, short_config())
     rot, trans = pose_errors(better.cam_to_world, truth.cam_to_world)

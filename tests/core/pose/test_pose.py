@@ -362,3 +362,33 @@ def test_a_wrong_top_retrieval_on_a_near_symmetric_part_keeps_the_right_basin():
     turned = refine(cloud, [views[6].camera], query, config)
     assert pose_errors(turned.cam_to_world, truth.cam_to_world)[0] > 2.5  # the twin's basin
     assert turned.loss > res.loss
+
+
+def test_a_refinement_stopped_at_its_iteration_limit_goes_on_through_the_masked_levels():
+    """With one LM step per working-size level the refinement stops short of the truth
+    (not converged); ``repeat_unconverged`` runs those levels again until it converges, and
+    changes nothing where it converged."""
+    torch.manual_seed(0)
+    cloud = blob_scene()
+    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    truth = se3_exp(torch.tensor([0.04, -0.03, 0.05, 0.08, -0.05, 0.06])) @ start.world_to_cam
+    with torch.no_grad():
+        query = render(cloud, start.with_pose(truth)).image
+    short = RefineConfig(levels=(24, 48, 48), iterations=(2, 1, 1), blur_sigma=(1.0, 0.5, 0.0),
+                         jacobians=("flow", "fd", "fd"), outlier_from_level=1,
+                         repeat_unconverged=0)
+    once = refine(cloud, [start], query, short)
+    again = refine(cloud, [start], query, replace(short, repeat_unconverged=20))
+    err_once = pose_errors(once.cam_to_world, torch.linalg.inv(truth))
+    err_again = pose_errors(again.cam_to_world, torch.linalg.inv(truth))
+    assert not once.converged and again.converged
+    assert err_again[0] < 0.5 * err_once[0] and err_again[0] < 3e-3, (err_once, err_again)
+    assert again.renders > once.renders
+    # converged refinements are left alone
+    full = RefineConfig(levels=(24, 48), iterations=(10, 6), blur_sigma=(1.0, 0.5),
+                        jacobians=("flow", "fd"), outlier_from_level=1)
+    a = refine(cloud, [start], query, replace(full, repeat_unconverged=0))
+    b = refine(cloud, [start], query, replace(full, repeat_unconverged=3))
+    assert a.converged and torch.equal(a.world_to_cam, b.world_to_cam) and a.renders == b.renders
+    with pytest.raises(ValueError, match="repeat_unconverged"):
+        RefineConfig(repeat_unconverged=-1)
