@@ -40,14 +40,21 @@ def test_a_shrunk_level_renders_like_the_full_render_shrunk():
     assert cloud_at_scale(cloud, 1.0, full) is cloud
 
 
-@pytest.mark.parametrize("jacobians", [("flow", "fd"), ("flow", "flow"), ("fd", "fd")])
-def test_lm_refinement_recovers_a_small_perturbation(jacobians):
+def perturbed_case():
+    """(cloud, start camera, truth world_to_cam, query): the blob scene seen from a pose
+    0.07 rad and 0.11 from ``start`` (twist: rotation first), 48 px."""
     torch.manual_seed(0)
     cloud = blob_scene()
     start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
     truth = se3_exp(torch.tensor([0.04, -0.03, 0.05, 0.08, -0.05, 0.06])) @ start.world_to_cam
     with torch.no_grad():
         query = render(cloud, start.with_pose(truth)).image
+    return cloud, start, truth, query
+
+
+@pytest.mark.parametrize("jacobians", [("flow", "fd"), ("flow", "flow"), ("fd", "fd")])
+def test_lm_refinement_recovers_a_small_perturbation(jacobians):
+    cloud, start, truth, query = perturbed_case()
     before = pose_errors(start.cam_to_world, torch.linalg.inv(truth))
     config = RefineConfig(levels=(24, 48), iterations=(10, 6), blur_sigma=(1.0, 0.5),
                           jacobians=jacobians)
@@ -368,12 +375,7 @@ def test_a_refinement_stopped_at_its_iteration_limit_goes_on_through_the_masked_
     """With one LM step per working-size level the refinement stops short of the truth
     (not converged); ``repeat_unconverged`` runs those levels again until it converges, and
     changes nothing where it converged."""
-    torch.manual_seed(0)
-    cloud = blob_scene()
-    start = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
-    truth = se3_exp(torch.tensor([0.04, -0.03, 0.05, 0.08, -0.05, 0.06])) @ start.world_to_cam
-    with torch.no_grad():
-        query = render(cloud, start.with_pose(truth)).image
+    cloud, start, truth, query = perturbed_case()
     short = RefineConfig(levels=(24, 48, 48), iterations=(2, 1, 1), blur_sigma=(1.0, 0.5, 0.0),
                          jacobians=("flow", "fd", "fd"), outlier_from_level=1,
                          repeat_unconverged=0)
