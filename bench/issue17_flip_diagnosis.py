@@ -23,17 +23,13 @@ from core.evaluation.evaluate import subset
 from core.geometry.se3 import pose_errors, so3_log
 from core.io.layouts import load_test_items
 from core.pose.lm import refine_lm
-from core.pose.long_axis import _masked_run, turned, working_levels
+from core.pose.long_axis import _masked_run, principal_axes, turned, working_levels
 
 torch.set_num_threads(int(os.environ.get("T", "2")))
 det = Detector.load(sys.argv[1])
 items = subset(load_test_items(sys.argv[2], det.working_size), int(sys.argv[3]))
 cloud, cfg = det.cloud, det.config.refine
-means = cloud.means.detach().double()
-w = cloud.opacities.detach().double().reshape(-1)
-centre = (means * w[:, None]).sum(0) / w.sum()
-d = means - centre
-eigval, eigvec = torch.linalg.eigh((d * w[:, None]).T @ d / w.sum())  # ascending
+centre, eigval, eigvec = principal_axes(cloud)  # ascending
 axes = {"long": eigvec[:, 2], "mid": eigvec[:, 1], "short": eigvec[:, 0]}
 print("principal variances (short, mid, long)", [round(float(v), 4) for v in eigval])
 inv = lambda m: torch.linalg.inv(m.double().cpu())  # noqa: E731

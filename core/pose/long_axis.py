@@ -39,16 +39,24 @@ from .lm import levels_for, refine_lm
 from .results import PoseResult
 
 
-def long_axis(cloud: GaussianCloud) -> tuple[Tensor, Tensor]:
-    """(centroid ``[3]``, unit long axis ``[3]``) of the cloud in world coordinates: the
-    opacity-weighted mean of the Gaussians' centres and the eigenvector of their weighted
-    covariance with the largest eigenvalue (float64)."""
+def principal_axes(cloud: GaussianCloud) -> tuple[Tensor, Tensor, Tensor]:
+    """(centroid ``[3]``, variances ``[3]`` ascending, unit axes ``[3, 3]`` as columns in the
+    same order) of the cloud in world coordinates: the opacity-weighted mean of the
+    Gaussians' centres and the eigen-decomposition of their weighted covariance (float64)."""
     means = cloud.means.detach().double()
     w = cloud.opacities.detach().double().reshape(-1)
     centre = (means * w[:, None]).sum(0) / w.sum().clamp_min(1e-12)
     d = means - centre
     cov = (d * w[:, None]).T @ d / w.sum().clamp_min(1e-12)
-    return centre, torch.linalg.eigh(cov)[1][:, -1]
+    variances, axes = torch.linalg.eigh(cov)
+    return centre, variances, axes
+
+
+def long_axis(cloud: GaussianCloud) -> tuple[Tensor, Tensor]:
+    """(centroid ``[3]``, unit long axis ``[3]``) of the cloud in world coordinates: the
+    principal axis of the largest variance (:func:`principal_axes`)."""
+    centre, _, axes = principal_axes(cloud)
+    return centre, axes[:, -1]
 
 
 def turned(world_to_cam: Tensor, centre: Tensor, axis: Tensor, angle: float) -> Tensor:
