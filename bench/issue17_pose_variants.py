@@ -4,7 +4,7 @@ same queries. A variant is ``name:key=value,...`` with keys ``k`` (retrieval can
 confirmed, CoarseConfig.top_k), ``h`` (hypotheses), ``pnp`` (CoarseConfig.pnp, 0 or 1), ``fin`` (RefineConfig.finalists),
 ``screen`` (RefineConfig.screen_iterations), ``tfin`` (RefineConfig.turn_finalists), ``ofl`` (RefineConfig.outlier_from_level),
 ``levels``, ``its``, ``blur``, ``jac`` (RefineConfig's per-level tuples, ``/``-separated), ``tol``
-(RefineConfig.tolerance), ``mindec`` (RefineConfig.min_decrease), ``rob`` (RefineConfig.robust_scale), ``robl``
+(RefineConfig.tolerance), ``mindec`` (RefineConfig.min_decrease), ``othr`` / ``ow`` (RefineConfig.outlier_threshold / outlier_width), ``rob`` (RefineConfig.robust_scale), ``robl``
 (RefineConfig.robust_from_level), ``turn`` (DetectConfig.turn_when_uncertain, 0 or 1: turns about the
 part's long axis where the pose agreement is below the calibrated uncertain level). ``SPLIT=val`` in the
 environment takes a NeRF scene's val split instead of its test split (choices on val,
@@ -29,11 +29,11 @@ torch.set_num_threads(int(os.environ.get("T", "2")))
 model, data, limit = sys.argv[1], sys.argv[2], int(sys.argv[3])
 base = DetectConfig()
 coarse_keys = {"k": "top_k", "h": "hypotheses", "pnp": "pnp"}
-refine_keys = {"rep": "repeat_unconverged", "fin": "finalists", "tfin": "turn_finalists", "screen": "screen_iterations", "ofl": "outlier_from_level",
+refine_keys = {"ow": "outlier_width", "rep": "repeat_unconverged", "fin": "finalists", "tfin": "turn_finalists", "screen": "screen_iterations", "ofl": "outlier_from_level",
                "robl": "robust_from_level"}
 tuple_keys = {"levels": ("levels", int), "its": ("iterations", int),
               "blur": ("blur_sigma", float), "jac": ("jacobians", str)}
-float_keys = {"tol": "tolerance", "mindec": "min_decrease", "rob": "robust_scale"}
+float_keys = {"othr": "outlier_threshold", "tol": "tolerance", "mindec": "min_decrease", "rob": "robust_scale"}
 split = os.environ.get("SPLIT")
 for spec in sys.argv[4:] or ["default"]:
     name, _, body = spec.partition(":")

@@ -18,9 +18,9 @@ report bar (docs/RESULTS.md, eighteenth session):
 - where a turn starts 0.07 rad from the truth, the 64 px steps pull it 0.22 rad away
   (the missing piece); with the 128 px screen as well, that query ends 0.003 rad off.
 The ``turn_finalists`` lowest of all the screened turns are each refined through the
-working-size levels and the best of them once more (from a turn, one pass can stop at its
-iteration limit short of the basin's floor). That pose is kept where its photometric loss
-is below the refined pose's.
+working-size levels (a pass that stops at its iteration limit goes on,
+``RefineConfig.repeat_unconverged``), and the best of them is kept where its photometric
+loss is below the refined pose's.
 """
 
 from __future__ import annotations
@@ -122,11 +122,7 @@ def turn_about_long_axis(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
         r = refine_lm(cloud, [camera.with_pose(brief.world_to_cam)], query, full, background)
         renders += r.renders
         finals.append((r.loss, angle, r))
-    _, angle, best = min(finals, key=lambda f: f[0])
-    final = refine_lm(cloud, [camera.with_pose(best.world_to_cam)], query, full, background)
-    renders += final.renders
-    if not final.loss < best.loss:
-        final = best
+    _, angle, final = min(finals, key=lambda f: f[0])
     if not final.loss < base:
         return replace(pose, renders=pose.renders + renders)
     return replace(final, renders=pose.renders + renders, hypothesis=pose.hypothesis,
