@@ -15,7 +15,7 @@ class RefineConfig:
     lr_decay_every: int = 100
     # lm
     # longer image side per level, coarse to fine (the last two: the working size, the
-    # second without blur); sides above the query's own are clamped to it and merged
+    # second without blur); sides above the query's own are clamped to it
     levels: tuple[int, ...] = (32, 64, 128, 128)
     # most LM iterations per level; a level stops sooner once a step gains less than
     # min_decrease. The last level's 12 (4 before) let a start left 0.14 rad off by the coarse
@@ -26,9 +26,9 @@ class RefineConfig:
     # iterations[0]), and how many of the lowest then run the second level
     screen_iterations: int = 3
     finalists: int = 2
-    # from this level on (index into the levels left after clamping to the query's size),
-    # blobs where render and query differ by more than outlier_threshold and that are at
-    # least outlier_width (odd) px across are left out of the residual
+    # from this level on (where its side is not clamped to a smaller query), blobs where
+    # render and query differ by more than outlier_threshold and that are at least
+    # outlier_width (odd) px across are left out of the residual
     # (:meth:`_Level.mask_outliers`); None: never
     outlier_from_level: int | None = 2
     outlier_threshold: float = 0.2
@@ -58,8 +58,9 @@ class RefineConfig:
     turn_screens: tuple[tuple[int, int], ...] = ((0, 5), (8, 3))
     turn_finalists: int = 2
     # a refinement whose last level stopped at its iteration limit (not converged) runs the
-    # masked working-size levels again, at most this many times, each with its blobs masked
-    # afresh at the pose reached: on the report bar two such queries went 0.0185 -> 0.0094
+    # levels from outlier_from_level on again, at most this many times, each with its blobs
+    # masked afresh at the pose reached (where masked_levels masks them): on the report bar
+    # two such queries went 0.0185 -> 0.0094
     # and 0.0201 -> 0.0181 rad; lego's poses and renders do not change (docs/RESULTS.md,
     # nineteenth session)
     repeat_unconverged: int = 2

@@ -255,19 +255,24 @@ def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, ma
 
 
 def levels_for(config: RefineConfig, side: int) -> list[tuple[int, int, float, str]]:
-    """(side, iterations, blur, Jacobian) per level; the first level at or above the
-    query's own size is clamped to it and the larger ones after it are merged into it (the
-    query is never upsampled)."""
-    levels: list[tuple[int, int, float, str]] = []
-    clamped = False
-    for lv, it, sg, jac in zip(config.levels, config.iterations, config.blur_sigma,
-                               config.jacobians):
-        if lv > side and clamped:
-            levels[-1] = (side, levels[-1][1] + it, sg, jac)
-            continue
-        clamped = lv >= side
-        levels.append((min(lv, side), it, sg, jac))
-    return levels
+    """(side, iterations, blur, Jacobian) per level, each side clamped to the query's own
+    (the query is never upsampled), so that a small query runs the whole coarse-to-fine
+    schedule, blur and Jacobians included, at its own size. (Merging the clamped levels into
+    one 30-step finite-difference level, as before, spent the render budget at 64 px:
+    docs/RESULTS.md, twentieth session.)"""
+    return [(min(lv, side), it, sg, jac) for lv, it, sg, jac in
+            zip(config.levels, config.iterations, config.blur_sigma, config.jacobians)]
+
+
+def masked_levels(config: RefineConfig, side: int) -> range:
+    """Indices of the levels whose defect blobs are masked for a query of longer side
+    ``side``: from ``outlier_from_level`` on, those at their configured side. A level
+    clamped to a smaller query is not masked (at 64 px masks cost the tuning classes F1,
+    docs/RESULTS.md, sixteenth and twentieth sessions); empty without masks."""
+    if config.outlier_from_level is None:
+        return range(0)
+    full = next((i for i, lv in enumerate(config.levels) if lv > side), len(config.levels))
+    return range(config.outlier_from_level, max(full, config.outlier_from_level))
 
 
 @dataclass
@@ -284,7 +289,8 @@ class _Candidate:
 
 def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, background) -> PoseResult:
     starts = [c.to(cloud.device) for c in starts]
-    levels = levels_for(config, max(starts[0].width, starts[0].height))
+    side = max(starts[0].width, starts[0].height)
+    levels, masking = levels_for(config, side), masked_levels(config, side)
     renders = 0
 
     masked: list[float] = []  # share of pixels masked, per level run
@@ -297,8 +303,7 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
         side, _, sigma, jac = levels[level_index]
         level = Level(cloud, c.camera, query, side, sigma, background,
                       c.camera.world_to_cam @ c.T)
-        mask = (config.outlier_from_level is not None
-                and level_index >= config.outlier_from_level)
+        mask = level_index in masking
         c.state.renders_before = renders
         robust = level_index >= config.robust_from_level
         c.T, c.cost, c.converged, share = lm_iterations(

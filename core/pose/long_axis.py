@@ -35,7 +35,7 @@ from ..geometry.se3 import so3_exp
 from ..splat import photometric_loss, render
 from ..splat.cloud import GaussianCloud
 from .config import RefineConfig
-from .lm import levels_for, refine_lm
+from .lm import levels_for, masked_levels, refine_lm
 from .results import PoseResult
 
 
@@ -70,12 +70,13 @@ def turned(world_to_cam: Tensor, centre: Tensor, axis: Tensor, angle: float) -> 
 
 
 def working_levels(config: RefineConfig, side: int) -> list[tuple[int, int, float, str]]:
-    """The levels (side, iterations, blur, Jacobian) from which defect blobs are masked,
-    clamped to a query of longer side ``side``; empty when none are (no mask, or a query so
-    small that the masked levels are clamped away, or the paper's Adam refinement)."""
-    if config.outlier_from_level is None or config.method != "lm":
+    """The levels (side, iterations, blur, Jacobian) whose defect blobs are masked for a
+    query of longer side ``side`` (:func:`core.pose.lm.masked_levels`); empty when none are
+    (no mask, or a query smaller than the masked levels, or the paper's Adam refinement)."""
+    if config.method != "lm":
         return []
-    return levels_for(config, side)[config.outlier_from_level:]
+    levels = levels_for(config, side)
+    return [levels[i] for i in masked_levels(config, side)]
 
 
 def _masked_run(masked: RefineConfig, levels: list[tuple[int, int, float, str]]) -> RefineConfig:

@@ -207,9 +207,22 @@ def test_levels_are_clamped_to_the_query_size():
     config = RefineConfig()
     assert [lv[0] for lv in levels_for(config, 128)] == [32, 64, 128, 128]
     small = levels_for(config, 48)
-    assert [lv[0] for lv in small] == [32, 48]
-    assert sum(lv[1] for lv in small) == sum(config.iterations)
-    assert small[-1][3] == "fd"  # the finest level's Jacobian and blur are kept
+    assert [lv[0] for lv in small] == [32, 48, 48, 48]
+    # each level keeps its own steps, blur and Jacobian: the coarse-to-fine schedule runs
+    # at the query's size
+    assert [lv[1:] for lv in small] == list(zip(config.iterations, config.blur_sigma,
+                                                config.jacobians))
+
+
+def test_blobs_are_masked_only_at_levels_of_their_configured_size():
+    from core.pose.lm import masked_levels
+
+    assert list(masked_levels(RefineConfig(), 128)) == [2, 3]
+    assert list(masked_levels(RefineConfig(), 400)) == [2, 3]
+    assert list(masked_levels(RefineConfig(), 64)) == []  # clamped: not masked
+    assert list(masked_levels(RefineConfig(), 100)) == []
+    assert list(masked_levels(RefineConfig(outlier_from_level=1), 64)) == [1]
+    assert list(masked_levels(RefineConfig(outlier_from_level=None), 128)) == []
 
 
 def test_finalists_are_chosen_at_the_second_level(monkeypatch):
