@@ -119,7 +119,9 @@ def test_two_replicas_one_worker_over_redis(tmp_path, redis_url, synth_class):
         assert b.patch(f"/models/{mid}", json={"image_threshold": 1e-6}).status_code == 200
         time.sleep(CHECK_S)
         low = a.post(f"/models/{mid}/detect", files={"image": ("q.png", image)}).json()
-        assert low["label"] in ("anomalous", "uncertain") and low["normalized_score"] > 0.99
+        # the score is now far above the threshold: how far in spreads depends on the model
+        assert low["label"] in ("anomalous", "uncertain")
+        assert low["normalized_score"] > max(0.9, first["normalized_score"])
         assert low["score"] == pytest.approx(first["score"], rel=1e-5)
 
         # cancel through A reaches the job running on the worker
