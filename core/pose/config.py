@@ -26,10 +26,10 @@ class RefineConfig:
     # iterations[0]), and how many of the lowest then run the second level
     screen_iterations: int = 3
     finalists: int = 2
-    # from this level on (where its side is not clamped to a smaller query), blobs where
-    # render and query differ by more than outlier_threshold and that are at least
-    # outlier_width (odd) px across are left out of the residual
-    # (:meth:`_Level.mask_outliers`); None: never
+    # from this level on (where it is finer than the level before it, once clamped to the
+    # query's size: core.pose.lm.masked_levels), blobs where render and query differ by more
+    # than outlier_threshold and that are at least outlier_width (odd) px across are left
+    # out of the residual (:meth:`_Level.mask_outliers`); None: never
     outlier_from_level: int | None = 2
     outlier_threshold: float = 0.2
     outlier_width: int = 3

@@ -266,13 +266,17 @@ def levels_for(config: RefineConfig, side: int) -> list[tuple[int, int, float, s
 
 def masked_levels(config: RefineConfig, side: int) -> range:
     """Indices of the levels whose defect blobs are masked for a query of longer side
-    ``side``: from ``outlier_from_level`` on, those at their configured side. A level
-    clamped to a smaller query is not masked (at 64 px masks cost the tuning classes F1,
-    docs/RESULTS.md, sixteenth and twentieth sessions); empty without masks."""
-    if config.outlier_from_level is None:
+    ``side``: from ``outlier_from_level`` on, where that level is finer than the one before
+    it. A query no larger than that level before (64 px by default) has no masked level: its
+    finer levels are clamped to the same size, and masks there cost the 64 px tuning classes
+    F1 (docs/RESULTS.md, sixteenth and twentieth sessions). Empty without masks."""
+    k = config.outlier_from_level
+    if k is None:
         return range(0)
-    full = next((i for i, lv in enumerate(config.levels) if lv > side), len(config.levels))
-    return range(config.outlier_from_level, max(full, config.outlier_from_level))
+    levels = levels_for(config, side)
+    if k >= len(levels) or (k > 0 and levels[k][0] <= levels[k - 1][0]):
+        return range(0)
+    return range(k, len(levels))
 
 
 @dataclass

@@ -214,14 +214,16 @@ def test_levels_are_clamped_to_the_query_size():
                                                 config.jacobians))
 
 
-def test_blobs_are_masked_only_at_levels_of_their_configured_size():
+def test_blobs_are_masked_only_at_levels_finer_than_the_unmasked_ones():
     from core.pose.lm import masked_levels
 
     assert list(masked_levels(RefineConfig(), 128)) == [2, 3]
     assert list(masked_levels(RefineConfig(), 400)) == [2, 3]
-    assert list(masked_levels(RefineConfig(), 64)) == []  # clamped: not masked
-    assert list(masked_levels(RefineConfig(), 100)) == []
-    assert list(masked_levels(RefineConfig(outlier_from_level=1), 64)) == [1]
+    assert list(masked_levels(RefineConfig(), 96)) == [2, 3]  # 96 px is finer than 64
+    assert list(masked_levels(RefineConfig(), 64)) == []  # all clamped to 64: not masked
+    assert list(masked_levels(RefineConfig(), 48)) == []
+    assert list(masked_levels(RefineConfig(outlier_from_level=1), 64)) == [1, 2, 3]
+    assert list(masked_levels(RefineConfig(outlier_from_level=0), 48)) == [0, 1, 2, 3]
     assert list(masked_levels(RefineConfig(outlier_from_level=None), 128)) == []
 
 
