@@ -59,9 +59,9 @@ class RefineConfig:
     turn_finalists: int = 2
     # a refinement whose last level stopped at its iteration limit (not converged) runs the
     # levels from outlier_from_level on again, at most this many times, each with its blobs
-    # masked afresh at the pose reached (where masked_levels masks them): on the report bar
-    # two such queries went 0.0185 -> 0.0094
-    # and 0.0201 -> 0.0181 rad; lego's poses and renders do not change (docs/RESULTS.md,
+    # masked afresh at the pose reached (where masked_levels masks them; at 64 px and below
+    # they run unmasked): on the report bar two such queries went 0.0185 -> 0.0094 and
+    # 0.0201 -> 0.0181 rad; lego's poses and renders do not change (docs/RESULTS.md,
     # nineteenth session)
     repeat_unconverged: int = 2
 

@@ -33,8 +33,9 @@ Methods:
   ``c^2 log(1 + (r / c)^2)``, ``c = robust_scale``, minimised by iteratively reweighted
   least squares: the coarse levels have no mask, and there a missing part or a faint
   stain pulled near-symmetric parts 0.03-0.3 rad off their true pose. Where the last level
-  stops at its iteration limit, the masked levels run again (``repeat_unconverged``), each
-  masking its blobs afresh at the pose reached.
+  stops at its iteration limit, the levels from ``outlier_from_level`` on run again
+  (``repeat_unconverged``), each masking its blobs afresh at the pose reached where it is
+  masked (:func:`core.pose.lm.masked_levels`; at 64 px and below none is).
 
 Every render is counted (``PoseResult.renders``).
 """
