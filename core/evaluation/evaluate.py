@@ -8,6 +8,7 @@ import time
 from collections.abc import Callable
 
 import torch
+from torch import Tensor
 
 from ..geometry.se3 import pose_errors
 from ..io.views import TestItem
@@ -38,6 +39,21 @@ COARSE_HIT_TRANSLATION = 0.05  # of the camera's distance to the origin
 MARGIN_NO_RIVAL = 10.0  # the basin margin counted when no start screened into another basin
 
 
+def image_displacement_px(cloud, camera, truth_world_to_cam: Tensor) -> float:
+    """How far the found pose moves the part in the image: the mean distance, in pixels of
+    ``camera`` (the found pose at the working size), between the projections of the
+    cloud's Gaussian centres at ``camera``'s pose and at the true ``truth_world_to_cam
+    [4, 4]``, weighted by their opacities. A turn about a thin part's long axis shows as a
+    large rotation error and a small displacement: the image barely tells it."""
+    means = cloud.means.detach()
+    camera = camera.to(means.device)
+    d = (camera.project(means) - camera.project(means, truth_world_to_cam.to(means.device)))
+    d = d.norm(dim=1)
+    w = torch.sigmoid(cloud.opacity_logits.detach().double())
+    keep = torch.isfinite(d)
+    return float((d[keep] * w[keep]).sum() / w[keep].sum().clamp_min(1e-12))
+
+
 def evaluate_pose(detector, items: list[TestItem],
                   log: Callable[[str], None] | None = None) -> dict:
     """Estimate each item's pose without its truth, then compare with ``item.camera``.
@@ -48,13 +64,14 @@ def evaluate_pose(detector, items: list[TestItem],
     right pose (success) from a wrong one: the AUROC of the pose agreement
     (:func:`core.anomaly.detect.pose_agreement` at the refined pose), of the negated
     refinement residual and of the margin to the second-best basin
-    (:attr:`core.pose.PoseDiagnostics.basin_margin`)."""
+    (:attr:`core.pose.PoseDiagnostics.basin_margin`). The errors in the image as well: the
+    part's displacement in pixels of the working size (:func:`image_displacement_px`)."""
     from ..anomaly.detect import pose_agreement
 
     items = [it for it in items if it.camera is not None]
     if not items:
         raise ValueError("no test item has a known pose to compare with")
-    rot, trans, c_rot, c_trans, secs, renders = [], [], [], [], [], []
+    rot, trans, c_rot, c_trans, secs, renders, px = [], [], [], [], [], [], []
     hit_any, hit_top, agree, resid, margin = [], [], [], [], []
     for k, it in enumerate(items):
         t0 = time.perf_counter()
@@ -66,6 +83,8 @@ def evaluate_pose(detector, items: list[TestItem],
         coarse = torch.linalg.inv(pose.diagnostics.coarse_world_to_cam.double())
         cr, ct = pose_errors(coarse, truth)
         rot.append(r), trans.append(t), c_rot.append(cr), c_trans.append(ct)
+        px.append(image_displacement_px(detector.cloud, detector.pose_camera(pose),
+                                        torch.linalg.inv(truth.double())))
         renders.append(pose.renders)
         dist = float(truth[:3, 3].double().norm())
         hits = []
@@ -77,7 +96,8 @@ def evaluate_pose(detector, items: list[TestItem],
         m = pose.diagnostics.basin_margin  # None: no other basin among the starts
         margin.append(MARGIN_NO_RIVAL if m is None else min(m, MARGIN_NO_RIVAL))
         if log:
-            log(f"{k + 1}/{len(items)} {it.name}: rot {r:.4f} rad, trans {t:.4f} "
+            log(f"{k + 1}/{len(items)} {it.name}: rot {r:.4f} rad, trans {t:.4f}, "
+                f"{px[-1]:.3f} px in the image "
                 f"(coarse {cr:.3f} / {ct:.3f}, right basin among starts: {any(hits)}), "
                 f"agreement {agree[-1]:.3f}, residual {resid[-1]:.5f}, basin margin "
                 f"{margin[-1]:.4g}, {pose.renders} renders, {secs[-1]:.2f} s")
@@ -89,6 +109,8 @@ def evaluate_pose(detector, items: list[TestItem],
         "translation_error_median": _median(trans),
         "rotation_error_mean_rad": _mean(rot),
         "rotation_error_median_rad": _median(rot),
+        "image_displacement_px_mean": _mean(px),
+        "image_displacement_px_median": _median(px),
         "success_rate": sum(ok) / len(ok),
         "coarse_translation_error_mean": _mean(c_trans),
         "coarse_rotation_error_mean_rad": _mean(c_rot),

@@ -107,6 +107,15 @@ class Camera:
         """Camera-to-world ``[4, 4]`` in OpenGL axes, as NeRF/Blender files store it."""
         return (self.cam_to_world.double() @ GL_TO_CV).to(torch.float32)
 
+    def project(self, points: Tensor, world_to_cam: Tensor | None = None) -> Tensor:
+        """Pixel coordinates ``[N, 2]`` (x right, y down, OpenCV) of world ``points [N, 3]``
+        through this camera's intrinsics, at ``world_to_cam`` (default its own); float64.
+        Points at or behind the camera plane come back as ``nan``."""
+        w2c = (self.world_to_cam if world_to_cam is None else world_to_cam).double()
+        pc = points.double() @ w2c[:3, :3].T + w2c[:3, 3]
+        z = torch.where(pc[:, 2] > 0, pc[:, 2], torch.full_like(pc[:, 2], float("nan")))
+        return torch.stack([self.fx * pc[:, 0] / z + self.cx, self.fy * pc[:, 1] / z + self.cy], 1)
+
     # --- changes ------------------------------------------------------------------------
     def scaled(self, width: int, height: int | None = None) -> Camera:
         """The same camera for an image resized to ``width x height`` (aspect kept when

@@ -1,10 +1,16 @@
 """Pose evaluation: errors, the coarse stage's hit rate and the pose confidence."""
 
+import math
+
 import torch
 
 from core.anomaly import Detector
 from core.evaluation import evaluate_pose
+from core.evaluation.evaluate import image_displacement_px
+from core.geometry import Camera
+from core.geometry.se3 import se3_exp
 from core.io import load_mad_test
+from core.splat import GaussianCloud
 
 
 def test_pose_evaluation_reports_coarse_hits_and_confidence(tiny_model, tiny_class, monkeypatch):
@@ -14,6 +20,7 @@ def test_pose_evaluation_reports_coarse_hits_and_confidence(tiny_model, tiny_cla
     assert res["queries"] == 2 and 0 <= res["coarse_hit_rate"] <= 1
     assert res["coarse_top_hit_rate"] <= res["coarse_hit_rate"]
     assert 0 < res["pose_agreement_mean"] <= 1
+    assert 0 <= res["image_displacement_px_median"] < 2  # right poses: within a pixel or so
     if res["success_rate"] == 1.0:
         assert res["confidence_auroc_agreement"] is None  # nothing to separate
 
@@ -44,3 +51,25 @@ def test_coarse_starts_are_recorded(tiny_model, tiny_class):
     starts = pose.diagnostics.candidates_world_to_cam
     assert 1 <= len(starts) <= det.coarse.config.hypotheses
     assert torch.equal(starts[pose.hypothesis], pose.diagnostics.coarse_world_to_cam)
+
+
+def test_a_turn_about_a_bars_long_axis_barely_moves_it_in_the_image():
+    """The image displacement tells the rotations the image constrains from those it does
+    not: the same angle about a thin bar's long axis moves it far less than about the
+    viewing direction."""
+    x = torch.linspace(-1, 1, 201)
+    bar = torch.stack([x, 0.05 * torch.cos(7 * x), 0.05 * torch.sin(7 * x)], 1)
+    cloud = GaussianCloud.from_points(bar, torch.full_like(bar, 0.5), 0.02, opacity=0.9)
+    cam = Camera.look_at([0, -3.3, 0], [0, 0, 0], [0, 0, 1], 0.69, 128, 128)
+    assert image_displacement_px(cloud, cam, cam.world_to_cam) == 0.0
+
+    def turned(axis):  # the camera turned by 0.02 rad about a world axis through the origin
+        xi = torch.zeros(6, dtype=torch.float64)
+        xi[axis] = 0.02
+        return cam.world_to_cam.double() @ se3_exp(xi)
+
+    about_long = image_displacement_px(cloud, cam, turned(0))  # world x: the bar's axis
+    about_view = image_displacement_px(cloud, cam, turned(1))  # world y: towards the camera
+    assert 0 < about_long < 0.2 < about_view
+    fx = cam.fx
+    assert math.isclose(about_view, fx * 0.02 * 0.5 / 3.3, rel_tol=0.25)  # mean |x| of 0.5

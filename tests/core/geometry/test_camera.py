@@ -40,3 +40,17 @@ def test_lego_frame_looks_at_the_origin(lego_dir):
         uv = cam.K @ p[:3] / p[2]
         assert (uv[:2] - 200).abs().max() < 40  # and near the image centre
         assert abs(cam.fx - 0.5 * 400 / math.tan(0.5 * meta["camera_angle_x"])) < 1e-3
+
+
+def test_project_matches_the_intrinsics_and_drops_points_behind():
+    cam = Camera.look_at([0, -4, 0], [0, 0, 0], [0, 0, 1], math.radians(40), 64, 48)
+    pts = torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.1, -0.2], [0.0, -6.0, 0.0]])
+    uv = cam.project(pts)
+    assert torch.allclose(uv[0], torch.tensor([32.0, 24.0], dtype=torch.float64), atol=1e-5)
+    p = cam.world_to_cam @ torch.tensor([0.3, 0.1, -0.2, 1.0])
+    assert torch.allclose(uv[1], (cam.K @ p[:3] / p[2])[:2].double(), atol=1e-4)
+    assert torch.isnan(uv[2]).all()  # behind the camera
+    # another pose: the target moves in the image
+    moved = cam.world_to_cam.clone()
+    moved[0, 3] += 0.1
+    assert cam.project(pts[:1], moved)[0, 0] > 32.0
