@@ -47,9 +47,9 @@ def image_displacement_px(cloud, camera, truth_world_to_cam: Tensor) -> float:
     large rotation error and a small displacement: the image barely tells it."""
     means = cloud.means.detach()
     camera = camera.to(means.device)
-    d = (camera.project(means) - camera.project(means, truth_world_to_cam.to(means.device)))
-    d = d.norm(dim=1)
-    w = torch.sigmoid(cloud.opacity_logits.detach().double())
+    d = (camera.project(means)
+         - camera.project(means, truth_world_to_cam.to(means.device))).norm(dim=1)
+    w = cloud.opacities.detach().double().reshape(-1)
     keep = torch.isfinite(d)
     return float((d[keep] * w[keep]).sum() / w[keep].sum().clamp_min(1e-12))
 
