@@ -7,7 +7,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from core.anomaly.calibrate import UNCERTAIN_RANGE, UNCERTAIN_Z, f1_threshold, robust_threshold
+from core.anomaly.calibrate import f1_threshold, robust_threshold, uncertain_level
 from core.anomaly.score import combine_terms, gaussian_blur
 from core.evaluation.metrics import image_auroc
 
@@ -49,8 +49,7 @@ def analyse(path):
     NS = rec["normals"]
     P, T = rec["pseudo"], rec["test"]
     w = (1.0 / torch.cat([n["terms"].float() for n in N]).mean(dim=(0, 2, 3))).tolist()
-    ag = np.array([n["agreement"] for n in N]); med = np.median(ag)
-    ub = float(np.clip(med - max(UNCERTAIN_Z * 1.4826 * np.median(np.abs(ag - med)), 0.1), *UNCERTAIN_RANGE))
+    ub = uncertain_level([n["agreement"] for n in N])
     out = {}
     for name, sigma, fn in [("max s4", 4, "max")] or [("max s8", 8, "max"), ("top200 s4", 4, "topk"),
                             ("edge-norm s4", 4, "edge"), ("edge-norm s8", 8, "edge"),

@@ -14,7 +14,7 @@ import torch
 
 from core.anomaly import Detector
 from core.evaluation.evaluate import image_displacement_px
-from core.geometry.se3 import pose_errors
+from core.geometry.se3 import pose_errors, so3_log
 from core.io.layouts import load_test_items
 from core.pose.lm import Level, robust_cost
 from core.pose.long_axis import long_axis
@@ -33,9 +33,8 @@ for it in load_test_items(sys.argv[2], det.working_size):
     cam = det.pose_camera(pose)
     true_w2c = torch.linalg.inv(truth).to(cam.world_to_cam.dtype)
     rot, trans = pose_errors(pose.cam_to_world, truth)
-    rel = pose.cam_to_world.double()[:3, :3] @ truth[:3, :3].T  # world-frame rotation error
-    w = torch.stack([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
-    about_long = float((w / w.norm().clamp_min(1e-12)) @ axis).__abs__()
+    w = so3_log(pose.cam_to_world.double()[:3, :3] @ truth[:3, :3].T)  # world-frame error
+    about_long = abs(float(w / w.norm().clamp_min(1e-12) @ axis))
     px = image_displacement_px(det.cloud, cam, true_w2c)
     level = Level(det.cloud, cam, c.query.to(det.cloud.device), max(cam.width, cam.height), 0.0,
                   det.background)

@@ -1,8 +1,7 @@
 # ruff: noqa: E501  (a measurement script of a closing note)
 """The uncertain level's floor, offline: detect every test image of a calibrated model once,
 then give the verdicts at the stored uncertain level and at the level the calibration's
-normals give with other floors (median - max(4 robust sigmas, floor), clipped as
-core.anomaly.calibrate does). An image below a level is "uncertain"; others keep their
+normals give with other floors (core.anomaly.calibrate.uncertain_level). An image below a level is "uncertain"; others keep their
 label. (A higher level would also try the turn about the long axis on more images; that is
 not simulated, so the uncertain rates are upper bounds.)
 
@@ -11,20 +10,16 @@ not simulated, so the uncertain rates are upper bounds.)
 import json
 import sys
 
-import numpy as np
 import torch
 
 from core.anomaly import Detector
-from core.anomaly.calibrate import UNCERTAIN_RANGE, UNCERTAIN_Z
+from core.anomaly.calibrate import uncertain_level
 from core.evaluation.evaluate import verdict_rates
 from core.io.layouts import load_test_items
 
 torch.set_num_threads(2)
 det = Detector.load(sys.argv[1])
 cal = det.model.metadata["calibration"]
-agree_n = np.asarray(cal["pose_agreement_normal"], dtype=np.float64)
-med = float(np.median(agree_n))
-sigma = 1.4826 * float(np.median(np.abs(agree_n - med)))
 rows = []
 for it in load_test_items(sys.argv[2], det.working_size):
     r = det.detect(it.image)
@@ -32,7 +27,7 @@ for it in load_test_items(sys.argv[2], det.working_size):
     rows.append((it.name, it.label, r.pose_agreement, base, r.label))
 print(f"stored level {det.uncertain_below:.4f}")
 for floor in map(float, sys.argv[3:]):
-    level = float(np.clip(med - max(UNCERTAIN_Z * sigma, floor), *UNCERTAIN_RANGE))
+    level = uncertain_level(cal["pose_agreement_normal"], floor)
     verdicts = ["uncertain" if a < level else b for _, _, a, b, _ in rows]
     rates = verdict_rates(verdicts, [y for _, y, _, _, _ in rows])
     flagged = [n for (n, _, a, _, _) in rows if a < level]

@@ -73,8 +73,19 @@ MAX_FALSE_ALARM = 0.05  # the operating point: at most this share of calibration
 # (normal_tail_bound); recorded by a calibration (calibrations from before it: none)
 PREDICTED_FALSE_ALARM = 0.05
 MIN_TAIL_NORMALS = 5  # fewer normals than this: no tail bound
-UNCERTAIN_Z = 4.0  # uncertain below median - max(z robust sigmas, 0.1) of normal agreement
+UNCERTAIN_Z = 4.0  # uncertain below median - max(z robust sigmas, floor) of normal agreement
+UNCERTAIN_FLOOR = 0.1
 UNCERTAIN_RANGE = (0.3, 0.95)
+
+
+def uncertain_level(agreements, floor: float = UNCERTAIN_FLOOR) -> float:
+    """The pose agreement below which an answer is "uncertain", from the calibration
+    normals' ``agreements``: median - max(:data:`UNCERTAIN_Z` robust sigmas, ``floor``),
+    clipped to :data:`UNCERTAIN_RANGE`."""
+    a = np.asarray(agreements, dtype=np.float64)
+    med = float(np.median(a))
+    sigma = 1.4826 * float(np.median(np.abs(a - med)))
+    return float(np.clip(med - max(UNCERTAIN_Z * sigma, floor), *UNCERTAIN_RANGE))
 
 
 def false_alarm_budget(n_normals: int) -> float:
@@ -218,9 +229,7 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         n_terms.append(t), n_agree.append(a), n_cams.append(cam)
         if progress:
             progress(f"calibration: normal {k + 1}/{len(normals)}")
-    med_a = float(np.median(n_agree))
-    sigma_a = 1.4826 * float(np.median(np.abs(np.asarray(n_agree) - med_a)))
-    uncertain_below = float(np.clip(med_a - max(UNCERTAIN_Z * sigma_a, 0.1), *UNCERTAIN_RANGE))
+    uncertain_below = uncertain_level(n_agree)
     found = [a >= uncertain_below for a in n_agree]  # the normals whose pose was found
     sure = found if any(found) else [True] * len(n_agree)
     # a normal whose pose was lost sets neither the weights nor the field
