@@ -7,8 +7,8 @@ import numpy as np
 import torch
 
 from core.anomaly import Detector
+from core.anomaly.agreement import pose_agreement
 from core.anomaly.calibrate import shifted
-from core.anomaly.detect import pose_agreement
 from core.anomaly.pseudo import KINDS, pseudo_defect
 from core.io.layouts import load_test_items
 

@@ -7,7 +7,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from core.anomaly.calibrate import f1_threshold, robust_threshold, uncertain_level
+from core.anomaly.agreement import uncertain_level
+from core.anomaly.calibrate import f1_threshold, robust_threshold
 from core.anomaly.score import combine_terms, gaussian_blur
 from core.evaluation.metrics import image_auroc
 

@@ -18,7 +18,7 @@ from dataclasses import replace
 import torch
 
 from core.anomaly import Detector
-from core.anomaly.detect import pose_agreement
+from core.anomaly.agreement import pose_agreement
 from core.evaluation.evaluate import subset
 from core.geometry.se3 import pose_errors, so3_log
 from core.io.layouts import load_test_items

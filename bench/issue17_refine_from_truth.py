@@ -18,7 +18,7 @@ import torch
 
 import core.pose.lm as lm
 from core.anomaly import Detector
-from core.anomaly.detect import pose_agreement
+from core.anomaly.agreement import pose_agreement
 from core.evaluation.evaluate import pose_errors
 from core.io.layouts import load_test_items
 from core.pose import PoseResult

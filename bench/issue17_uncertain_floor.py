@@ -13,7 +13,7 @@ import sys
 import torch
 
 from core.anomaly import Detector
-from core.anomaly.calibrate import uncertain_level
+from core.anomaly.agreement import uncertain_level
 from core.evaluation.evaluate import verdict_rates
 from core.io.layouts import load_test_items
 

@@ -35,9 +35,11 @@ From them:
   (``bench/issue12_operating_point.py``);
 * expected recall per defect kind and size, at the image threshold;
 * ``uncertain_below``: the median pose agreement
-  (:func:`core.anomaly.detect.pose_agreement`) of the normals less 4 robust sigmas (at
+  (:func:`core.anomaly.agreement.pose_agreement`) of the normals less 4 robust sigmas (at
   least 0.1): below it the pose search lost the part and the answer is "uncertain"; such
-  calibration images are left out of the thresholds below;
+  calibration images are left out of the thresholds below. The detector's second-look
+  level (at least 0.05 below the median, :func:`core.anomaly.agreement.second_look_level`)
+  is derived from the same stored agreements (``pose_agreement_normal``);
 * ``score_spread``: the robust spread of the normal scores (1.4826 MAD), for the
   normalised score.
 
@@ -60,7 +62,8 @@ from torch import Tensor
 
 from ..geometry.camera import Camera
 from ..io.views import View
-from .detect import NORMAL_ERROR, pose_agreement
+from .agreement import pose_agreement, second_look_level, uncertain_level
+from .detect import NORMAL_ERROR
 from .normal_error import NormalErrorField, field_values, splat_back
 from .pseudo import KINDS, pseudo_defect
 from .score import resize_map
@@ -73,19 +76,6 @@ MAX_FALSE_ALARM = 0.05  # the operating point: at most this share of calibration
 # (normal_tail_bound); recorded by a calibration (calibrations from before it: none)
 PREDICTED_FALSE_ALARM = 0.05
 MIN_TAIL_NORMALS = 5  # fewer normals than this: no tail bound
-UNCERTAIN_Z = 4.0  # uncertain below median - max(z robust sigmas, floor) of normal agreement
-UNCERTAIN_FLOOR = 0.1
-UNCERTAIN_RANGE = (0.3, 0.95)
-
-
-def uncertain_level(agreements, floor: float = UNCERTAIN_FLOOR) -> float:
-    """The pose agreement below which an answer is "uncertain", from the calibration
-    normals' ``agreements``: median - max(:data:`UNCERTAIN_Z` robust sigmas, ``floor``),
-    clipped to :data:`UNCERTAIN_RANGE`."""
-    a = np.asarray(agreements, dtype=np.float64)
-    med = float(np.median(a))
-    sigma = 1.4826 * float(np.median(np.abs(a - med)))
-    return float(np.clip(med - max(UNCERTAIN_Z * sigma, floor), *UNCERTAIN_RANGE))
 
 
 def false_alarm_budget(n_normals: int) -> float:
@@ -252,9 +242,10 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         detector.model.extras[NORMAL_ERROR] = field.cpu()
 
     cal["uncertain_below"] = uncertain_below
-    # the pseudo-defects are located as the line's photos will be: a pose below this level
-    # gets the detector's second look (DetectConfig.turn_when_uncertain)
+    # the pseudo-defects are located as the line's photos will be: a pose below these levels
+    # gets the detector's second looks (DetectConfig.sides_when_doubtful, turn_when_uncertain)
     detector.uncertain_below = uncertain_below
+    detector.second_look_below = second_look_level(n_agree, uncertain_below)
     defects = []
     cloud = detector.cloud.to("cpu")
     # pseudo-defects, for the expected recall and the report always; round by round, so that

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from kornia.morphology import opening
 from torch import Tensor
 
 from ..geometry.camera import Camera
@@ -29,8 +28,9 @@ from ..io.foreground import isolate
 from ..io.images import decode_image, resize_image
 from ..io.model_dir import ProductModel
 from ..pose import CoarseConfig, CoarseSearch, PoseResult, RefineConfig, refine
-from ..pose.long_axis import turn_about_long_axis
+from ..pose.long_axis import other_sides, turn_about_long_axis
 from ..splat.raster import render
+from .agreement import pose_agreement, second_look_level
 from .exposure import Exposure, correct, correction_fits_better, fit_exposure, part_pixels
 from .features import FeatureExtractor
 from .normal_error import NormalErrorField
@@ -62,6 +62,10 @@ class DetectConfig:
     # about the part's long axis (core.pose.long_axis: a missing piece pulls a thin part's
     # pose round it) and keep a better one
     turn_when_uncertain: bool = True
+    # where the pose agreement is below the calibrated second-look level (above the uncertain
+    # one, core.anomaly.agreement), try the pose's other sides (RefineConfig.side_turns about
+    # the long axis, core.pose.long_axis.other_sides) and keep a better fit
+    sides_when_doubtful: bool = True
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
     def __post_init__(self) -> None:
@@ -110,11 +114,6 @@ def normalize_score(score: float, threshold: float, spread: float) -> float:
     return float(1.0 / (1.0 + math.exp(-max(-60.0, min(60.0, z)))))
 
 
-AGREE_TOLERANCE = 0.15  # |render - query| (max over RGB) below this: the pixel agrees
-FOREGROUND = 0.04  # a pixel differs from the white background by more than this
-
-
-MAX_DEFECT_SHARE = 0.5  # compact disagreement over more of the part than this: a lost pose
 SILHOUETTE_MARGIN = 0.04  # share of the map's side the silhouette is widened by
 
 
@@ -137,23 +136,6 @@ def silhouette_region(alpha: Tensor, size: int) -> Tensor:
     a = resize_map(alpha, (size, size))
     k = 2 * max(1, round(SILHOUETTE_MARGIN * size)) + 1
     return torch.nn.functional.max_pool2d((a > 0.5).float()[None, None], k, 1, k // 2)[0, 0]
-
-
-def pose_agreement(query: Tensor, rendered: Tensor) -> float:
-    """Share of the part's pixels (foreground in the query or the render, ``[3, h, w]``
-    both) where the render at the refined pose agrees with the query, compact blobs of
-    disagreement (a defect: at least 3 px across) counting as agreeing unless they cover
-    more than half of the part. Near 1 for a right pose, with or without a defect; far
-    lower for a pose that lost the part (thin misaligned edges everywhere, or a part that
-    disagrees as a whole)."""
-    fg = ((1 - query).amax(0) > FOREGROUND) | ((1 - rendered).amax(0) > FOREGROUND)
-    if not fg.any():
-        return 1.0
-    bad = (query - rendered).abs().amax(0) >= AGREE_TOLERANCE
-    blobs = opening(bad.float()[None, None], torch.ones(3, 3, device=bad.device))[0, 0] > 0
-    share = float(blobs[fg].float().mean())
-    agree = ~bad | blobs if share <= MAX_DEFECT_SHARE else ~bad
-    return float(agree[fg].float().mean())
 
 
 class Detector:
@@ -199,6 +181,10 @@ class Detector:
         self.score_spread = float(cal.get("score_spread") or 0.1 * abs(thr))
         # below this pose agreement the answer is "uncertain" (None: never)
         self.uncertain_below: float | None = cal.get("uncertain_below")
+        # below this one the pose's other sides are tried (None: never); from the stored
+        # normals' agreements, so that calibrations from before it have it too
+        self.second_look_below: float | None = second_look_level(
+            cal.get("pose_agreement_normal"), self.uncertain_below)
         # weights of the map's terms (RGB, then each feature layer); None: the paper's 1s
         self.term_weights: list[float] | None = cal.get("term_weights")
         # the normal-error field the maps are divided by (None: calibrated without one)
@@ -307,9 +293,13 @@ class Detector:
         it moved lego's poses off; docs/RESULTS.md) or its background was taken away (``raw`` given:
         the isolated part may have holes where it looks like the station), the pose is
         refined once more on the compared query, from the pose found. Where the pose
-        agreement then stays below the calibrated uncertain level (``turn_when_uncertain``),
-        turns of the pose about the part's long axis are tried (:mod:`core.pose.long_axis`;
-        ``timings["turn"]``)."""
+        agreement then is below the calibrated uncertain level (``turn_when_uncertain``),
+        small turns of the pose about the part's long axis are tried
+        (:func:`core.pose.long_axis.turn_about_long_axis`, ``timings["turn"]``: a missing
+        piece pulls a thin part round it); where it is still below the second-look level
+        (``sides_when_doubtful``), the pose's other sides
+        (:func:`core.pose.long_axis.other_sides`, ``timings["sides"]``: the coarse stage
+        may start a near-symmetric part on the wrong one)."""
         pose, timings = self.estimate_pose(query)
         timings["score"] = 0.0
 
@@ -339,6 +329,15 @@ class Detector:
             timings["turn"] = time.perf_counter() - t1
             if pose.diagnostics.turn_rad is not None:
                 c = compared(pose)
+        if (self.config.sides_when_doubtful and self.second_look_below is not None
+                and pose_agreement(c.query, c.rendered) < self.second_look_below):
+            t1 = time.perf_counter()
+            side = other_sides(self.cloud, self.pose_camera(pose), pose, target,
+                               self.config.refine, self.background)
+            timings["sides"] = time.perf_counter() - t1
+            if not torch.equal(side.world_to_cam, pose.world_to_cam):
+                c = compared(side)
+            pose = side
         return pose, c, timings
 
     @torch.no_grad()

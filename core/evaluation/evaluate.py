@@ -62,11 +62,11 @@ def evaluate_pose(detector, items: list[TestItem],
     pose within 0.1 rad and 5 % of the camera distance of the truth: among all the starts
     handed to refinement, and as the first start) and how well a pose confidence tells a
     right pose (success) from a wrong one: the AUROC of the pose agreement
-    (:func:`core.anomaly.detect.pose_agreement` at the refined pose), of the negated
+    (:func:`core.anomaly.agreement.pose_agreement` at the refined pose), of the negated
     refinement residual and of the margin to the second-best basin
     (:attr:`core.pose.PoseDiagnostics.basin_margin`). The errors in the image as well: the
     part's displacement in pixels of the working size (:func:`image_displacement_px`)."""
-    from ..anomaly.detect import pose_agreement
+    from ..anomaly.agreement import pose_agreement
 
     items = [it for it in items if it.camera is not None]
     if not items:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -57,6 +58,10 @@ class RefineConfig:
     turn_angles: tuple[float, ...] = (-0.4, -0.3, -0.2, -0.1, 0.1, 0.2, 0.3, 0.4)
     turn_screens: tuple[tuple[int, int], ...] = ((0, 5), (8, 3))
     turn_finalists: int = 2
+    # the refined pose's other sides, tried where the detector doubts the pose
+    # (core.pose.long_axis.other_sides): turns about the part's long axis (rad), each the
+    # start of its own refinement through all the levels; (): none
+    side_turns: tuple[float, ...] = (math.pi / 2, math.pi, -math.pi / 2)
     # a refinement whose last level stopped at its iteration limit (not converged) runs the
     # levels from outlier_from_level on again, at most this many times, each with its blobs
     # masked afresh at the pose reached (where masked_levels masks them; at 64 px and below

@@ -21,6 +21,18 @@ The ``turn_finalists`` lowest of all the screened turns are each refined through
 working-size levels (a pass that stops at its iteration limit goes on,
 ``RefineConfig.repeat_unconverged``), and the best of them is kept where its photometric
 loss is below the refined pose's.
+
+:func:`other_sides` looks at the part's other sides. A totem can look like itself a quarter
+turn round its long axis, and when every coarse start lies on the wrong side the refinement
+polishes that side (hard class 00, good/7: 1.53 rad off, docs/RESULTS.md, twenty-first
+session). The refined pose turned by each of ``RefineConfig.side_turns`` is refined through
+all the levels, each on its own, and the lowest is kept where its photometric loss is below
+the pose's. The sides are not screened against each other at a coarse level: there they
+look alike, which is why the coarse stage chose the wrong one (on a column with one knob,
+a screening at 24 px ranked a side half a turn off first). Nor does a brief refinement of
+each do: on good/7 the right side, 0.19 rad off at its start, still fits worse than the
+wrong pose after five steps at 128 px, and ends within 0.01 rad of the truth only when
+refined from 32 px on.
 """
 
 from __future__ import annotations
@@ -86,6 +98,35 @@ def _masked_run(masked: RefineConfig, levels: list[tuple[int, int, float, str]])
                    iterations=tuple(lv[1] for lv in levels),
                    blur_sigma=tuple(lv[2] for lv in levels),
                    jacobians=tuple(lv[3] for lv in levels))
+
+
+def other_sides(cloud: GaussianCloud, camera: Camera, pose: PoseResult, query: Tensor,
+                config: RefineConfig, background: Tensor | None = None) -> PoseResult:
+    """``pose`` (of ``query [3, H, W]``; ``camera``: the query's camera at that pose) or the
+    best of the refinements started from its turns by ``config.side_turns`` about the
+    cloud's long axis, whichever has the lower photometric loss (:mod:`core.pose.long_axis`).
+    The result counts every render of the search; its ``diagnostics`` are ``pose``'s with
+    ``turn_rad`` set to the winning start's turn when it is kept. The paper's Adam
+    refinement: ``pose``."""
+    if config.method != "lm" or not config.side_turns:
+        return pose
+    background = background if background is not None else torch.ones(3, device=cloud.device)
+    query = query.to(cloud.device)
+    centre, axis = long_axis(cloud)
+    with torch.no_grad():
+        base = float(photometric_loss(render(cloud, camera.with_pose(pose.world_to_cam),
+                                             background).image, query))
+    renders, sides = pose.renders + 1, []
+    for angle in config.side_turns:
+        start = camera.with_pose(turned(pose.world_to_cam, centre, axis, angle))
+        r = refine_lm(cloud, [start], query, config, background)
+        renders += r.renders
+        sides.append((r.loss, angle, r))
+    loss, angle, side = min(sides, key=lambda s: s[0])
+    if not loss < base:
+        return replace(pose, renders=renders)
+    return replace(side, renders=renders, hypothesis=pose.hypothesis,
+                   diagnostics=replace(pose.diagnostics, turn_rad=float(angle)))
 
 
 def turn_about_long_axis(cloud: GaussianCloud, camera: Camera, pose: PoseResult,

@@ -23,8 +23,9 @@ class PoseDiagnostics:
     # over the winner's own, less 1; below 0 another basin screened better; None: every
     # start screened into the winner's basin (or there was one start)
     basin_margin: float | None = None
-    # the turn about the part's long axis (rad) that replaced the refined pose
-    # (core.pose.long_axis); None: none was tried or none was better
+    # the turn about the part's long axis (rad) that replaced the refined pose, or the
+    # other side it was refined from (core.pose.long_axis); None: none was tried or none
+    # was better
     turn_rad: float | None = None
 
 

@@ -266,7 +266,9 @@ class Detection(BaseModel):
         None, description="the image's exposure relative to the model's render, removed "
                           "before scoring")
     timings: dict[str, float] = Field(description="seconds per stage: decode, isolate, coarse, "
-                                                  "refine, score, encode, wait, total")
+                                                  "refine, score, encode, wait, total; and "
+                                                  "where the pose was looked at again: "
+                                                  "rerefine, turn, sides")
     request_id: Optional[str] = None
 
 

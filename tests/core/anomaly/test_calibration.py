@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from core.anomaly import Detector, normalize_score
+from core.anomaly import DetectConfig, Detector, normalize_score
+from core.anomaly.agreement import pose_agreement, second_look_level, uncertain_level
 from core.anomaly.calibrate import (
     expected_recall,
     f1_threshold,
@@ -14,7 +15,6 @@ from core.anomaly.calibrate import (
     predicted_false_alarm,
     shifted,
 )
-from core.anomaly.detect import pose_agreement
 from core.anomaly.pseudo import KINDS, defective_cloud, pseudo_defect, visible_gaussians
 from core.io import ProductModel
 from core.splat import render
@@ -123,7 +123,8 @@ def test_a_pseudo_defect_lies_on_the_part_and_its_removal_restores_the_render(
 
 
 def test_a_pose_forced_far_off_is_uncertain(model, monkeypatch):
-    det = Detector(model)
+    # without the other sides' search, which may find the part again from a far pose
+    det = Detector(model, config=DetectConfig(sides_when_doubtful=False))
     assert det.calibrated and det.uncertain_below is not None
     view = model.train_views[0]
     far = model.train_views[len(model.train_views) // 2].camera
@@ -140,6 +141,17 @@ def test_a_pose_forced_far_off_is_uncertain(model, monkeypatch):
     lost = det.detect(view.image)
     assert lost.label == "uncertain" and "pose" in lost.reason
     assert lost.pose_agreement < right.pose_agreement
+
+
+def test_the_second_look_level_lies_above_the_uncertain_level():
+    agree = [0.99, 0.995, 0.998, 0.97, 0.985]  # median 0.99, 4 robust sigmas 0.03
+    lo = uncertain_level(agree)
+    assert lo == pytest.approx(0.89)  # the floor of 0.1 binds
+    assert second_look_level(agree, lo) == pytest.approx(0.94)  # and here 0.05
+    assert second_look_level(agree, 0.96) == 0.96  # never below the uncertain level
+    assert second_look_level(None, lo) == lo and second_look_level([], None) is None
+    spread = [0.99, 0.9, 0.95, 0.85, 0.97]  # 4 robust sigmas above both floors
+    assert second_look_level(spread, uncertain_level(spread)) == uncertain_level(spread)
 
 
 def test_pose_agreement_is_one_for_identical_images():

@@ -9,7 +9,13 @@ from core.anomaly.detect import DetectConfig
 from core.geometry import Camera
 from core.geometry.se3 import pose_errors
 from core.pose import PoseResult, RefineConfig, refine
-from core.pose.long_axis import long_axis, turn_about_long_axis, turned, working_levels
+from core.pose.long_axis import (
+    long_axis,
+    other_sides,
+    turn_about_long_axis,
+    turned,
+    working_levels,
+)
 from core.splat import GaussianCloud, render
 
 
@@ -115,20 +121,79 @@ def test_no_turn_without_masked_working_levels():
     assert turn_about_long_axis(cloud, truth, right, query, RefineConfig()) is right
 
 
-def test_the_detector_turns_only_a_pose_it_does_not_trust(tiny_model, monkeypatch):
+def column_scene():
+    """A column along z that looks the same from its four sides but for a small red knob,
+    and a camera on a ring round it (azimuth in rad, 48 px)."""
+    g = torch.Generator().manual_seed(5)
+    side = torch.rand(400, 3, generator=g) * torch.tensor([0.5, 0.5, 2.0]) - torch.tensor(
+        [0.25, 0.25, 1.0])
+    colours = torch.rand(400, 3, generator=g)
+    quarter = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    sides = [side @ torch.linalg.matrix_power(quarter, k).T for k in range(4)]
+    knob = torch.tensor([0.3, 0.0, 0.5]) + 0.04 * torch.randn(40, 3, generator=g)
+    red = torch.tensor([[0.9, 0.1, 0.1]]).expand(40, 3)
+    cloud = GaussianCloud.from_points(torch.cat(sides + [knob]),
+                                      torch.cat([colours] * 4 + [red]), 0.05, opacity=0.8)
+
+    def cam(azimuth):
+        eye = [4 * math.cos(azimuth), 4 * math.sin(azimuth), 1.2]
+        return Camera.look_at(eye, [0, 0, 0], [0, 0, 1], math.radians(45), 48, 48)
+
+    return cloud, cam
+
+
+def test_the_other_sides_of_a_near_symmetric_part_recover_a_pose_on_the_wrong_side():
+    """A start a quarter turn round the column refines to the wrong side (the knob is all
+    that tells them apart); a refinement started from the refined pose's other sides about
+    the long axis (``RefineConfig.side_turns``) finds the right one, and a right pose stays
+    as it is."""
+    cloud, cam = column_scene()
+    assert abs(float(long_axis(cloud)[1][2])) > 0.99  # the column's axis
+    truth = cam(0.3)
+    with torch.no_grad():
+        query = render(cloud, truth).image
+    config = RefineConfig(levels=(24, 48, 48), iterations=(8, 6, 6), blur_sigma=(1.0, 0.5, 0.0),
+                          jacobians=("flow", "fd", "fd"), outlier_from_level=1)
+    wrong = refine(cloud, [cam(0.3 + math.pi / 2 + 0.05)], query, config)
+    assert pose_errors(wrong.cam_to_world, truth.cam_to_world)[0] > 1.0
+    found = other_sides(cloud, truth.with_pose(wrong.world_to_cam), wrong, query, config)
+    rot, trans = pose_errors(found.cam_to_world, truth.cam_to_world)
+    assert rot < 0.03 and trans < 0.1, (rot, trans)
+    assert found.diagnostics.turn_rad == pytest.approx(-math.pi / 2)
+    assert found.loss < wrong.loss and found.renders > wrong.renders
+
+    right = refine(cloud, [cam(0.32)], query, config)
+    kept = other_sides(cloud, truth.with_pose(right.world_to_cam), right, query, config)
+    assert kept.diagnostics.turn_rad is None
+    assert torch.equal(kept.world_to_cam, right.world_to_cam)
+    assert kept.renders > right.renders  # the search is counted
+    none = RefineConfig(side_turns=())
+    assert other_sides(cloud, truth.with_pose(wrong.world_to_cam), wrong, query, none) is wrong
+
+
+def test_the_detector_looks_again_only_at_a_pose_it_doubts(tiny_model, monkeypatch):
+    """Below the uncertain level the small turns are tried, then (the pose still below the
+    second-look level) the other sides; below the second-look level alone only the
+    sides; each as its switch allows."""
     calls = []
 
-    def record(cloud, camera, pose, query, config, background=None):
-        calls.append(pose)
-        return pose
+    def record(name):
+        def look(cloud, camera, pose, query, config, background=None):
+            calls.append(name)
+            return pose
+        return look
 
-    monkeypatch.setattr(detect_module, "turn_about_long_axis", record)
+    monkeypatch.setattr(detect_module, "turn_about_long_axis", record("turn"))
+    monkeypatch.setattr(detect_module, "other_sides", record("sides"))
     view = Detector.load(tiny_model).model.holdout_views[1]
-    for trust, config, expected in ((1.01, None, 1), (0.0, None, 0),
-                                    (1.01, DetectConfig(turn_when_uncertain=False), 0)):
+    for second, trust, config, expected in (
+            (1.01, 1.01, None, ["turn", "sides"]), (1.01, 0.0, None, ["sides"]),
+            (0.0, 0.0, None, []),
+            (1.01, 1.01, DetectConfig(turn_when_uncertain=False), ["sides"]),
+            (1.01, 1.01, DetectConfig(sides_when_doubtful=False), ["turn"])):
         det = Detector.load(tiny_model, config=config)
-        det.uncertain_below = trust
+        det.second_look_below, det.uncertain_below = second, trust
         calls.clear()
         _, _, timings = det.locate(det.working_image(view.image))
-        assert len(calls) == expected
-        assert ("turn" in timings) == bool(expected)
+        assert calls == expected
+        assert {"sides", "turn"} & set(timings) == set(expected)
