@@ -6,7 +6,8 @@ confirmed, CoarseConfig.top_k), ``h`` (hypotheses), ``pnp`` (CoarseConfig.pnp, 0
 ``levels``, ``its``, ``blur``, ``jac`` (RefineConfig's per-level tuples, ``/``-separated), ``tol``
 (RefineConfig.tolerance), ``mindec`` (RefineConfig.min_decrease), ``othr`` / ``ow`` (RefineConfig.outlier_threshold / outlier_width), ``rob`` (RefineConfig.robust_scale), ``robl``
 (RefineConfig.robust_from_level), ``turn`` (DetectConfig.turn_when_uncertain, 0 or 1: turns about the
-part's long axis where the pose agreement is below the calibrated uncertain level). ``SPLIT=val`` in the
+part's long axis where the pose agreement is below the calibrated uncertain level), ``sides``
+(DetectConfig.sides_when_doubtful, 0 or 1: the pose's other sides below the second-look level). ``SPLIT=val`` in the
 environment takes a NeRF scene's val split instead of its test split (choices on val,
 figures on test). ``T`` in the environment: torch threads (default 2; 1 for two jobs side by side).
 
@@ -46,7 +47,8 @@ for spec in sys.argv[4:] or ["default"]:
                             for k, v in kv.items() if k in tuple_keys},
                          **{float_keys[k]: float(v) for k, v in kv.items() if k in float_keys})
     det = Detector.load(model, config=replace(base, coarse=coarse, refine=refine_cfg,
-                                              turn_when_uncertain=bool(int(kv.get("turn", 1)))))
+                                              turn_when_uncertain=bool(int(kv.get("turn", 1))),
+                                              sides_when_doubtful=bool(int(kv.get("sides", 1)))))
     items = subset(load_nerf_test(data, det.working_size, split) if split
                    else load_test_items(data, det.working_size), limit)
     r = evaluate_pose(det, items)
