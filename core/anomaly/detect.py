@@ -321,23 +321,19 @@ class Detector:
             pose, target = again, c.query
             timings["rerefine"] = time.perf_counter() - t1
             c = compared(pose)
-        if (self.config.turn_when_uncertain and self.uncertain_below is not None
-                and pose_agreement(c.query, c.rendered) < self.uncertain_below):
+        for enabled, level, look, stage in (
+                (self.config.turn_when_uncertain, self.uncertain_below, turn_about_long_axis,
+                 "turn"),
+                (self.config.sides_when_doubtful, self.second_look_below, other_sides, "sides")):
+            if not enabled or level is None or pose_agreement(c.query, c.rendered) >= level:
+                continue
             t1 = time.perf_counter()
-            pose = turn_about_long_axis(self.cloud, self.pose_camera(pose), pose, target,
-                                        self.config.refine, self.background)
-            timings["turn"] = time.perf_counter() - t1
-            if pose.diagnostics.turn_rad is not None:
-                c = compared(pose)
-        if (self.config.sides_when_doubtful and self.second_look_below is not None
-                and pose_agreement(c.query, c.rendered) < self.second_look_below):
-            t1 = time.perf_counter()
-            side = other_sides(self.cloud, self.pose_camera(pose), pose, target,
-                               self.config.refine, self.background)
-            timings["sides"] = time.perf_counter() - t1
-            if not torch.equal(side.world_to_cam, pose.world_to_cam):
-                c = compared(side)
-            pose = side
+            found = look(self.cloud, self.pose_camera(pose), pose, target, self.config.refine,
+                         self.background)
+            timings[stage] = time.perf_counter() - t1
+            if not torch.equal(found.world_to_cam, pose.world_to_cam):
+                c = compared(found)
+            pose = found
         return pose, c, timings
 
     @torch.no_grad()
