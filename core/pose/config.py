@@ -28,12 +28,20 @@ class RefineConfig:
     screen_iterations: int = 3
     finalists: int = 2
     # from this level on (where it is finer than the level before it, once clamped to the
-    # query's size: core.pose.lm.masked_levels), blobs where render and query differ by more
-    # than outlier_threshold and that are at least outlier_width (odd) px across are left
-    # out of the residual (:meth:`_Level.mask_outliers`); None: never
+    # query's size: core.pose.lm.working_masked_levels), blobs where render and query
+    # differ by more than outlier_threshold and that are at least outlier_width (odd) px
+    # across are left out of the residual (:meth:`core.pose.lm.Level.mask_outliers`); None: never
     outlier_from_level: int | None = 2
     outlier_threshold: float = 0.2
     outlier_width: int = 3
+    # where the working-size levels are masked, mask the coarse levels before them too,
+    # each at its own size; the candidates are still ranked on their unmasked costs (a
+    # wrong pose masks its own disagreement). Unmasked, a missing piece a quarter of a thin
+    # part's length pulled its pose 0.3-1.5 rad round at 32 and 64 px, even from a start
+    # 0.01 rad off; masked, right poses were lost from starts further off. So the detector
+    # searches again with it only where it doubts the pose (DetectConfig.
+    # masks_when_uncertain; docs/RESULTS.md, twenty-third session)
+    coarse_outliers: bool = False
     # from level robust_from_level on (after the screening), the residual is weighed by the
     # Cauchy loss of this scale (intensity of the blurred images; None: plain squares), so
     # that a defect the blob mask misses (a missing part at the coarse levels, a faint
@@ -64,8 +72,8 @@ class RefineConfig:
     side_turns: tuple[float, ...] = (math.pi / 2, math.pi, -math.pi / 2)
     # a refinement whose last level stopped at its iteration limit (not converged) runs the
     # levels from outlier_from_level on again, at most this many times, each with its blobs
-    # masked afresh at the pose reached (where masked_levels masks them; at 64 px and below
-    # they run unmasked): on the report bar two such queries went 0.0185 -> 0.0094 and
+    # masked afresh at the pose reached (where working_masked_levels masks them; at 64 px
+    # and below they run unmasked): on the report bar two such queries went 0.0185 -> 0.0094 and
     # 0.0201 -> 0.0181 rad; lego's poses and renders do not change (docs/RESULTS.md,
     # nineteenth session)
     repeat_unconverged: int = 2

@@ -91,6 +91,7 @@ class Level:
         q = resize_image(query, self.camera.width, self.camera.height)
         self.target = self._blur(q).reshape(-1)
         self.weight: Tensor | None = None  # [P] or None (all ones)
+        self.unweighted: Tensor | None = None  # [P], the last evaluate's residual, no weights
         self.renders = 0
 
     def _blur(self, img: Tensor) -> Tensor:
@@ -105,6 +106,7 @@ class Level:
         self.renders += 1
         out = render(self.cloud, self.camera, self.background, viewmat=viewmat)
         r = self._blur(out.image).reshape(-1) - self.target
+        self.unweighted = r
         return (r if self.weight is None else r * self.weight), out
 
     def residual(self, viewmat: Tensor) -> Tensor:
@@ -190,10 +192,12 @@ def irls_weights(r: Tensor, scale: float) -> Tensor:
 @torch.no_grad()
 def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, max_iter: int,
                    state: LMState, jacobian: str, mask_outliers: bool = False
-                   ) -> tuple[Tensor, float, bool, float]:
-    """Up to ``max_iter`` LM steps from ``T``; returns (T, cost, converged, share of the
-    pixels masked). ``mask_outliers``: first mask the defect-like blobs of the residual at
-    ``T`` (:meth:`Level.mask_outliers`, from the same render).
+                   ) -> tuple[Tensor, float, float, bool, float]:
+    """Up to ``max_iter`` LM steps from ``T``; returns (T, cost, the cost there without the
+    mask, converged, share of the pixels masked). ``mask_outliers``: first mask the
+    defect-like blobs of the residual at ``T`` (:meth:`Level.mask_outliers`, from the same
+    render); the steps then ignore them, but the unmasked cost is what ranks one pose
+    against another (a wrong pose masks its own disagreement).
 
     ``jacobian="flow"`` linearises at each accepted pose (no extra renders) and falls back to
     finite differences for one iteration when its step finds no descent (measured: it
@@ -202,6 +206,7 @@ def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, ma
     flow = jacobian == "flow"
     lam = state.damping
     r, out = level.evaluate(w2c @ T)
+    raw = level.unweighted
     masked = 0.0
     if mask_outliers:
         masked = level.mask_outliers(r, config.outlier_threshold, config.outlier_width)
@@ -238,7 +243,7 @@ def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, ma
                 improved = True
                 lam = max(lam / 3, 1e-7)
                 rel = (cost - cost_new) / max(cost, 1e-12)
-                T, r, cost = T_new, r_new, cost_new
+                T, r, cost, raw = T_new, r_new, cost_new, level.unweighted
                 J = level.flow_jacobian(out_new, w2c) if flow else None
                 exact = not flow
                 break
@@ -251,7 +256,7 @@ def lm_iterations(level: Level, w2c: Tensor, T: Tensor, config: RefineConfig, ma
             converged = True
             break
     state.damping = lam
-    return T, cost, converged, masked
+    return T, cost, cost if level.weight is None else robust_cost(raw, scale), converged, masked
 
 
 def levels_for(config: RefineConfig, side: int) -> list[tuple[int, int, float, str]]:
@@ -264,12 +269,13 @@ def levels_for(config: RefineConfig, side: int) -> list[tuple[int, int, float, s
             zip(config.levels, config.iterations, config.blur_sigma, config.jacobians)]
 
 
-def masked_levels(config: RefineConfig, side: int) -> range:
-    """Indices of the levels whose defect blobs are masked for a query of longer side
-    ``side``: from ``outlier_from_level`` on, where that level is finer than the one before
-    it. A query no larger than that level before (64 px by default) has no masked level: its
+def working_masked_levels(config: RefineConfig, side: int) -> range:
+    """Indices of the levels from ``outlier_from_level`` on (the working size), masked for
+    a query of longer side ``side`` where that level is finer than the one before it. A
+    query no larger than that level before (64 px by default) has no masked level: its
     finer levels are clamped to the same size, and masks there cost the 64 px tuning classes
-    F1 (docs/RESULTS.md, sixteenth and twentieth sessions). Empty without masks."""
+    F1 (docs/RESULTS.md, sixteenth and twentieth sessions). Empty without masks. These are
+    the levels that a look again at a pose goes through (:mod:`core.pose.long_axis`)."""
     k = config.outlier_from_level
     if k is None:
         return range(0)
@@ -277,6 +283,16 @@ def masked_levels(config: RefineConfig, side: int) -> range:
     if k >= len(levels) or (k > 0 and levels[k][0] <= levels[k - 1][0]):
         return range(0)
     return range(k, len(levels))
+
+
+def masked_levels(config: RefineConfig, side: int) -> range:
+    """Indices of the levels whose defect blobs :func:`refine_lm` masks for a query of
+    longer side ``side``: the working-size ones (:func:`working_masked_levels`) and, with
+    ``coarse_outliers``, every level before them too (none where those are none)."""
+    working = working_masked_levels(config, side)
+    if config.coarse_outliers and len(working):
+        return range(0, working.stop)
+    return working
 
 
 @dataclass
@@ -287,7 +303,8 @@ class _Candidate:
     camera: Camera
     T: Tensor  # [4, 4], the refined world_to_cam is camera.world_to_cam @ T
     state: LMState
-    cost: float = float("inf")
+    cost: float = float("inf")  # the last level's, as minimised (masked)
+    rank_cost: float = float("inf")  # the same without the mask: what ranks candidates
     converged: bool = False
 
 
@@ -310,7 +327,7 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
         mask = level_index in masking
         c.state.renders_before = renders
         robust = level_index >= config.robust_from_level
-        c.T, c.cost, c.converged, share = lm_iterations(
+        c.T, c.cost, c.rank_cost, c.converged, share = lm_iterations(
             level, c.camera.world_to_cam, c.T,
             config if robust else replace(config, robust_scale=None), iters, c.state, jac, mask)
         masked.append(share)
@@ -324,9 +341,9 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
     several = len(candidates) > 1
     for c in candidates:
         advance(c, 0, config.screen_iterations if several else levels[0][1])
-    screen_costs = [c.cost for c in candidates]
-    screened = [(c.camera.world_to_cam @ c.T, c.cost) for c in candidates]
-    candidates.sort(key=lambda c: c.cost)
+    screen_costs = [c.rank_cost for c in candidates]
+    screened = [(c.camera.world_to_cam @ c.T, c.rank_cost) for c in candidates]
+    candidates.sort(key=lambda c: c.rank_cost)
     next_level = 1
     if several and len(levels) == 1:  # no second level to compare at: finish this one
         advance(candidates[0], 0, levels[0][1] - config.screen_iterations)
@@ -334,12 +351,12 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
         candidates = candidates[:config.finalists]
         for c in candidates:
             advance(c, 1, levels[1][1])
-        candidates.sort(key=lambda c: c.cost)
+        candidates.sort(key=lambda c: c.rank_cost)
         next_level = 2
     best = candidates[0]
     for li in range(next_level, len(levels)):
         advance(best, li, levels[li][1])
-    masked_from = config.outlier_from_level
+    masked_from = config.outlier_from_level  # the working size, masked or not
     for _ in range(config.repeat_unconverged if masked_from is not None else 0):
         if best.converged:
             break

@@ -47,7 +47,7 @@ from ..geometry.se3 import so3_exp
 from ..splat import photometric_loss, render
 from ..splat.cloud import GaussianCloud
 from .config import RefineConfig
-from .lm import levels_for, masked_levels, refine_lm
+from .lm import levels_for, refine_lm, working_masked_levels
 from .results import PoseResult
 
 
@@ -83,12 +83,13 @@ def turned(world_to_cam: Tensor, centre: Tensor, axis: Tensor, angle: float) -> 
 
 def working_levels(config: RefineConfig, side: int) -> list[tuple[int, int, float, str]]:
     """The levels (side, iterations, blur, Jacobian) whose defect blobs are masked for a
-    query of longer side ``side`` (:func:`core.pose.lm.masked_levels`); empty when none are
+    query of longer side ``side`` at the working size
+    (:func:`core.pose.lm.working_masked_levels`); empty when none are
     (no mask, or a query smaller than the masked levels, or the paper's Adam refinement)."""
     if config.method != "lm":
         return []
     levels = levels_for(config, side)
-    return [levels[i] for i in masked_levels(config, side)]
+    return [levels[i] for i in working_masked_levels(config, side)]
 
 
 def _masked_run(masked: RefineConfig, levels: list[tuple[int, int, float, str]]) -> RefineConfig:

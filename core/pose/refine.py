@@ -25,17 +25,25 @@ Methods:
   Several hypotheses: each runs ``screen_iterations`` at the coarsest level; the
   ``finalists`` lowest then run the second level, and the lowest of them goes on (at
   32 px alone, a pose turned by 60-90 deg can fit a near-symmetric object better than the
-  right one). From ``outlier_from_level`` on (the working size), each level first leaves
-  out the blobs where the render and the query disagree (:meth:`core.pose.lm.Level.mask_outliers`): a
-  missing brick or a burr would otherwise pull the pose towards hiding it. From
-  ``robust_from_level`` on (after the screening, so that the hypotheses are ranked on the
-  plain squares), the squares are replaced by the Cauchy loss
-  ``c^2 log(1 + (r / c)^2)``, ``c = robust_scale``, minimised by iteratively reweighted
-  least squares: the coarse levels have no mask, and there a missing part or a faint
-  stain pulled near-symmetric parts 0.03-0.3 rad off their true pose. Where the last level
-  stops at its iteration limit, the levels from ``outlier_from_level`` on run again
-  (``repeat_unconverged``), each masking its blobs afresh at the pose reached where it is
-  masked (:func:`core.pose.lm.masked_levels`; at 64 px and below none is).
+  right one). Each level first leaves out the blobs where the render and the query
+  disagree (:meth:`core.pose.lm.Level.mask_outliers`): a missing brick or a burr would
+  otherwise pull the pose towards hiding it. That is done from ``outlier_from_level`` on
+  (the working size) and, with ``coarse_outliers``, at the coarse levels before it too:
+  unmasked there, a missing piece a quarter of a thin part's length pulled its pose
+  0.3-1.5 rad round; masked there, right poses were lost from starts further off (the
+  detector searches again with the masks where it doubts a pose:
+  ``DetectConfig.masks_when_uncertain``). The candidates are ranked on their unmasked
+  costs all the same (:func:`core.pose.lm.lm_iterations`): a wrong pose masks its own
+  disagreement, and ranked on the masked costs 13 of the tuning bar's 40 queries ended
+  about half a turn off, 11 of them right before (docs/RESULTS.md, twenty-third session).
+  A query of 64 px and below has no masked level
+  (:func:`core.pose.lm.masked_levels`). From ``robust_from_level`` on (after the
+  screening, so that the hypotheses are ranked on the plain squares), the squares are
+  replaced by the Cauchy loss ``c^2 log(1 + (r / c)^2)``, ``c = robust_scale``, minimised
+  by iteratively reweighted least squares: a defect the mask misses (a faint stain) pulls
+  the pose less. Where the last level stops at its iteration limit, the levels from
+  ``outlier_from_level`` on run again (``repeat_unconverged``), each masking its blobs
+  afresh at the pose reached where it is masked.
 
 Every render is counted (``PoseResult.renders``).
 """

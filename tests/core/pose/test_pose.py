@@ -215,21 +215,30 @@ def test_levels_are_clamped_to_the_query_size():
 
 
 def test_blobs_are_masked_only_at_levels_finer_than_the_unmasked_ones():
-    from core.pose.lm import masked_levels
+    from core.pose.lm import masked_levels, working_masked_levels
 
+    working = working_masked_levels
+    assert list(working(RefineConfig(), 128)) == [2, 3]
+    assert list(working(RefineConfig(), 400)) == [2, 3]
+    assert list(working(RefineConfig(), 96)) == [2, 3]  # 96 px is finer than 64
+    assert list(working(RefineConfig(), 64)) == []  # all clamped to 64: not masked
+    assert list(working(RefineConfig(), 48)) == []
+    assert list(working(RefineConfig(outlier_from_level=1), 64)) == [1, 2, 3]
+    assert list(working(RefineConfig(outlier_from_level=0), 48)) == [0, 1, 2, 3]
+    assert list(working(RefineConfig(outlier_from_level=None), 128)) == []
+    # with coarse_outliers, the coarse levels are masked too, where the working size is
+    coarse = RefineConfig(coarse_outliers=True)
+    assert list(masked_levels(coarse, 128)) == [0, 1, 2, 3]
+    assert list(masked_levels(coarse, 64)) == []
+    assert list(masked_levels(replace(coarse, outlier_from_level=None), 128)) == []
     assert list(masked_levels(RefineConfig(), 128)) == [2, 3]
-    assert list(masked_levels(RefineConfig(), 400)) == [2, 3]
-    assert list(masked_levels(RefineConfig(), 96)) == [2, 3]  # 96 px is finer than 64
-    assert list(masked_levels(RefineConfig(), 64)) == []  # all clamped to 64: not masked
-    assert list(masked_levels(RefineConfig(), 48)) == []
-    assert list(masked_levels(RefineConfig(outlier_from_level=1), 64)) == [1, 2, 3]
-    assert list(masked_levels(RefineConfig(outlier_from_level=0), 48)) == [0, 1, 2, 3]
-    assert list(masked_levels(RefineConfig(outlier_from_level=None), 128)) == []
 
 
 def test_finalists_are_chosen_at_the_second_level(monkeypatch):
     """Screening ranks the starts at the first level; the ``finalists`` lowest run the
-    second level, and the lowest there goes on, even if it screened worse."""
+    second level, and the lowest there goes on, even if it screened worse. The ranking is
+    on the unmasked costs: a masked cost, in the reverse order here, would let a wrong
+    pose hide its own disagreement."""
     import core.pose.lm as refine_module
 
     # cost per (level side, start index): start 2 screens best but is wrong at 32 px
@@ -240,7 +249,8 @@ def test_finalists_are_chosen_at_the_second_level(monkeypatch):
         i = int(w2c[0, 3].item())  # the start's index, planted in its translation
         calls.append((level.camera.width, i))
         scales.append((level.camera.width, config.robust_scale))
-        return T, costs.get(level.camera.width, [0.0] * 4)[i], True, 0.0
+        unmasked = costs.get(level.camera.width, [0.0] * 4)[i]
+        return T, 1.0 - unmasked, unmasked, True, 0.0
 
     monkeypatch.setattr(refine_module, "lm_iterations", fake)
     cloud = blob_scene(50)
