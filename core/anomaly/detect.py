@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -28,6 +28,7 @@ from ..io.foreground import isolate
 from ..io.images import decode_image, resize_image
 from ..io.model_dir import ProductModel
 from ..pose import CoarseConfig, CoarseSearch, PoseResult, RefineConfig, refine
+from ..pose.lm import masked_levels
 from ..pose.long_axis import other_sides, turn_about_long_axis
 from ..splat.raster import render
 from .agreement import pose_agreement, second_look_level
@@ -58,6 +59,11 @@ class DetectConfig:
     # also lowers the photometric loss at the pose found: the pose is refined again on the
     # corrected query (a darker part pulls the photometric fit off the pose)
     rerefine_drift: float = 0.04
+    # where the pose agreement is below the calibrated uncertain level, search again from the
+    # coarse starts with the defect blobs masked at the coarse levels too (RefineConfig.
+    # coarse_outliers: a missing piece pulls a thin part's pose round at the unmasked coarse
+    # levels) and keep that pose where the render agrees with more of the part's pixels
+    masks_when_uncertain: bool = True
     # where the pose agreement is below the calibrated uncertain level, try turns of the pose
     # about the part's long axis (core.pose.long_axis: a missing piece pulls a thin part's
     # pose round it) and keep a better one
@@ -293,13 +299,18 @@ class Detector:
         it moved lego's poses off; docs/RESULTS.md) or its background was taken away (``raw`` given:
         the isolated part may have holes where it looks like the station), the pose is
         refined once more on the compared query, from the pose found. Where the pose
-        agreement then is below the calibrated uncertain level (``turn_when_uncertain``),
-        small turns of the pose about the part's long axis are tried
-        (:func:`core.pose.long_axis.turn_about_long_axis`, ``timings["turn"]``: a missing
-        piece pulls a thin part round it); where it is still below the second-look level
-        (``sides_when_doubtful``), the pose's other sides
-        (:func:`core.pose.long_axis.other_sides`, ``timings["sides"]``: the coarse stage
-        may start a near-symmetric part on the wrong one)."""
+        agreement then is below the calibrated uncertain level, the pose is searched again
+        from the coarse starts with the defect blobs masked at the coarse levels too
+        (``masks_when_uncertain``, ``timings["masked"]``: a missing piece pulls a thin part's
+        pose round at the unmasked coarse levels); where it is still below that level
+        (``turn_when_uncertain``), small turns of the pose about the part's long axis are
+        tried (:func:`core.pose.long_axis.turn_about_long_axis`, ``timings["turn"]``); where
+        it is still below the second-look level (``sides_when_doubtful``), the pose's other
+        sides (:func:`core.pose.long_axis.other_sides`, ``timings["sides"]``: the coarse
+        stage may start a near-symmetric part on the wrong one). Each look's pose replaces
+        the pose only where its render agrees with at least as many of the part's pixels: a
+        side that fits better on the whole image may just hide a missing piece (the tuning
+        bar's Missing/1, 0.14 -> 2.90 rad, agreement 0.93 -> 0.24)."""
         pose, timings = self.estimate_pose(query)
         timings["score"] = 0.0
 
@@ -321,7 +332,17 @@ class Detector:
             pose, target = again, c.query
             timings["rerefine"] = time.perf_counter() - t1
             c = compared(pose)
+        masked = replace(self.config.refine, coarse_outliers=True)
+        side = max(query.shape[-2:])
+
+        def search_masked(cloud, camera, p: PoseResult, q: Tensor, config, background):
+            again, _ = self.estimate_pose(q, masked)
+            return replace(again, renders=again.renders + p.renders)
+
         for enabled, level, look, stage in (
+                (self.config.masks_when_uncertain
+                 and masked_levels(masked, side) != masked_levels(self.config.refine, side),
+                 self.uncertain_below, search_masked, "masked"),
                 (self.config.turn_when_uncertain, self.uncertain_below, turn_about_long_axis,
                  "turn"),
                 (self.config.sides_when_doubtful, self.second_look_below, other_sides, "sides")):
@@ -331,9 +352,15 @@ class Detector:
             found = look(self.cloud, self.pose_camera(pose), pose, target, self.config.refine,
                          self.background)
             timings[stage] = time.perf_counter() - t1
-            if not torch.equal(found.world_to_cam, pose.world_to_cam):
-                c = compared(found)
-            pose = found
+            if torch.equal(found.world_to_cam, pose.world_to_cam):
+                pose = found
+                continue
+            t2 = time.perf_counter()
+            cf = self.compare(query, found, query_alpha, raw)
+            if pose_agreement(cf.query, cf.rendered) >= pose_agreement(c.query, c.rendered):
+                pose, c, timings["score"] = found, cf, time.perf_counter() - t2
+            else:  # e.g. a lower loss on fewer agreeing pixels: a defect hidden, not a fit
+                pose = replace(pose, renders=found.renders)
         return pose, c, timings
 
     @torch.no_grad()
@@ -345,14 +372,16 @@ class Detector:
         alpha = out.alpha[0]
         return torch.where(alpha > 0.5, out.depth[0] / alpha.clamp_min(1e-6), 0.0)
 
-    def estimate_pose(self, query: Tensor) -> tuple[PoseResult, dict[str, float]]:
-        """Pose of ``query`` at the working size: coarse search, then refinement."""
+    def estimate_pose(self, query: Tensor, refine_config: RefineConfig | None = None
+                      ) -> tuple[PoseResult, dict[str, float]]:
+        """Pose of ``query`` at the working size: coarse search, then refinement (with
+        ``refine_config``, default the detector's)."""
         t0 = time.perf_counter()
         with self._coarse_lock:
             hyps = self.coarse.search(query)
         t1 = time.perf_counter()
-        pose = refine(self.cloud, [h.camera for h in hyps], query, self.config.refine,
-                      self.background)
+        pose = refine(self.cloud, [h.camera for h in hyps], query,
+                      refine_config or self.config.refine, self.background)
         pose.diagnostics.coarse_view = hyps[pose.hypothesis].view_index
         pose.diagnostics.coarse_world_to_cam = hyps[pose.hypothesis].camera.world_to_cam
         pose.diagnostics.candidates_world_to_cam = [h.camera.world_to_cam for h in hyps]

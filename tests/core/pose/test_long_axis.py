@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -48,6 +49,23 @@ def bar_case():
     with torch.no_grad():
         query = render(cloud, truth).image
     return cloud, truth, query
+
+
+def test_masks_at_the_coarse_levels_keep_a_bar_missing_its_end_in_place():
+    """A bar whose last fifth is missing, refined from its true pose: unmasked at 32 px,
+    the missing end pulls the pose 0.4 rad round; masked there too, the pose stays (the
+    tuning bar's Missing images, docs/RESULTS.md, twenty-third session)."""
+    cloud = bar_cloud()
+    truth = Camera.look_at([0.8, -3.5, 1.2], [0, 0, 0], [0, 0, 1], math.radians(40), 64, 64)
+    with torch.no_grad():
+        query = render(cloud.subset(cloud.means[:, 0] < 0.6), truth).image
+    config = RefineConfig(levels=(32, 64, 64), iterations=(12, 6, 6), blur_sigma=(1.0, 0.5, 0.0),
+                          jacobians=("flow", "fd", "fd"), outlier_from_level=1,
+                          repeat_unconverged=0)
+    masked = refine(cloud, [truth], query, replace(config, coarse_outliers=True))
+    plain = refine(cloud, [truth], query, config)
+    assert pose_errors(masked.cam_to_world, truth.cam_to_world)[0] < 0.02
+    assert pose_errors(plain.cam_to_world, truth.cam_to_world)[0] > 0.2
 
 
 def test_the_long_axis_is_the_bar_s_length_through_its_middle():
@@ -197,3 +215,69 @@ def test_the_detector_looks_again_only_at_a_pose_it_doubts(tiny_model, monkeypat
         _, _, timings = det.locate(det.working_image(view.image))
         assert calls == expected
         assert {"sides", "turn"} & set(timings) == set(expected)
+
+
+def test_the_detector_searches_again_with_coarse_masks_only_below_the_uncertain_level(
+        tiny_model, monkeypatch):
+    """Below the uncertain level the pose is searched again with the coarse levels masked
+    (the tiny model's 40 px has no masked level, so the levels are planted), and the second
+    search's pose is kept only where its render agrees with more of the part's pixels."""
+    monkeypatch.setattr(detect_module, "masked_levels",
+                        lambda config, side: range(0 if config.coarse_outliers else 2, 4))
+    real = Detector.estimate_pose
+    view = Detector.load(tiny_model).model.holdout_views[1]
+
+    def far_off(pose):
+        w2c = pose.world_to_cam.clone()
+        w2c[0, 3] += 0.8  # the part pushed out of most of its silhouette
+        return replace(pose, world_to_cam=w2c)
+
+    calls = []
+    quiet = DetectConfig(turn_when_uncertain=False, sides_when_doubtful=False)
+    for trust, config, masked_far, first_far, expected in (
+            (1.01, quiet, True, False, ["plain", "masked"]),
+            (1.01, quiet, False, True, ["plain", "masked"]),
+            (0.0, quiet, False, True, ["plain"]),
+            (1.01, replace(quiet, masks_when_uncertain=False), False, True, ["plain"])):
+        def estimate(self, query, refine_config=None, masked_far=masked_far, first_far=first_far):
+            masked = refine_config is not None and refine_config.coarse_outliers
+            calls.append("masked" if masked else "plain")
+            pose, timings = real(self, query, refine_config)
+            return (far_off(pose) if (masked_far if masked else first_far) else pose), timings
+
+        monkeypatch.setattr(Detector, "estimate_pose", estimate)
+        det = Detector.load(tiny_model, config=config)
+        det.uncertain_below, det.second_look_below = trust, 0.0
+        calls.clear()
+        pose, c, timings = det.locate(det.working_image(view.image))
+        assert calls == expected
+        assert ("masked" in timings) == ("masked" in expected)
+        truth = view.camera.cam_to_world
+        off = pose_errors(pose.cam_to_world, truth)[1] > 0.5
+        # the far-off pose is kept only where no search with masks replaced it
+        assert off == (first_far and "masked" not in expected), (trust, masked_far, first_far)
+
+
+def test_a_look_s_pose_that_agrees_on_fewer_pixels_is_not_kept(tiny_model, monkeypatch):
+    """The other sides are chosen on the photometric loss; a side that fits the image better
+    while its render agrees with fewer of the part's pixels (a missing piece hidden) does
+    not replace the pose, but its renders are counted."""
+    view = Detector.load(tiny_model).model.holdout_views[1]
+
+    def far_side(cloud, camera, pose, query, config, background=None):
+        w2c = pose.world_to_cam.clone()
+        w2c[0, 3] += 0.8
+        return replace(pose, world_to_cam=w2c, renders=pose.renders + 100)
+
+    monkeypatch.setattr(detect_module, "other_sides", far_side)
+    query = Detector.load(tiny_model).working_image(view.image)
+    poses = []
+    for sides in (False, True):
+        det = Detector.load(tiny_model, config=DetectConfig(turn_when_uncertain=False,
+                                                            sides_when_doubtful=sides))
+        det.uncertain_below, det.second_look_below = 0.0, 1.01
+        pose, _, timings = det.locate(query)
+        assert ("sides" in timings) == sides
+        poses.append(pose)
+    assert torch.equal(poses[1].world_to_cam, poses[0].world_to_cam)
+    assert poses[1].renders == poses[0].renders + 100
