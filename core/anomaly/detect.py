@@ -62,7 +62,8 @@ class DetectConfig:
     # where the pose agreement is below the calibrated uncertain level, search again from the
     # coarse starts with the defect blobs masked at the coarse levels too (RefineConfig.
     # coarse_outliers: a missing piece pulls a thin part's pose round at the unmasked coarse
-    # levels) and keep that pose where the render agrees with more of the part's pixels
+    # levels) and keep that pose where its render agrees with at least as many of the part's
+    # pixels (the rule of every look again at a pose: Detector.locate)
     masks_when_uncertain: bool = True
     # where the pose agreement is below the calibrated uncertain level, try turns of the pose
     # about the part's long axis (core.pose.long_axis: a missing piece pulls a thin part's
