@@ -347,7 +347,8 @@ class Detector:
                 (self.config.turn_when_uncertain, self.uncertain_below, turn_about_long_axis,
                  "turn"),
                 (self.config.sides_when_doubtful, self.second_look_below, other_sides, "sides")):
-            if not enabled or level is None or pose_agreement(c.query, c.rendered) >= level:
+            agreement = pose_agreement(c.query, c.rendered)
+            if not enabled or level is None or agreement >= level:
                 continue
             t1 = time.perf_counter()
             found = look(self.cloud, self.pose_camera(pose), pose, target, self.config.refine,
@@ -358,7 +359,7 @@ class Detector:
                 continue
             t2 = time.perf_counter()
             cf = self.compare(query, found, query_alpha, raw)
-            if pose_agreement(cf.query, cf.rendered) >= pose_agreement(c.query, c.rendered):
+            if pose_agreement(cf.query, cf.rendered) >= agreement:
                 pose, c, timings["score"] = found, cf, time.perf_counter() - t2
             else:  # e.g. a lower loss on fewer agreeing pixels: a defect hidden, not a fit
                 pose = replace(pose, renders=found.renders)
