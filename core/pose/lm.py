@@ -303,8 +303,7 @@ class _Candidate:
     camera: Camera
     T: Tensor  # [4, 4], the refined world_to_cam is camera.world_to_cam @ T
     state: LMState
-    cost: float = float("inf")  # the last level's, as minimised (masked)
-    rank_cost: float = float("inf")  # the same without the mask: what ranks candidates
+    cost: float = float("inf")  # the last level's, without its mask: what ranks candidates
     converged: bool = False
 
 
@@ -327,7 +326,7 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
         mask = level_index in masking
         c.state.renders_before = renders
         robust = level_index >= config.robust_from_level
-        c.T, c.cost, c.rank_cost, c.converged, share = lm_iterations(
+        c.T, _, c.cost, c.converged, share = lm_iterations(
             level, c.camera.world_to_cam, c.T,
             config if robust else replace(config, robust_scale=None), iters, c.state, jac, mask)
         masked.append(share)
@@ -341,9 +340,9 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
     several = len(candidates) > 1
     for c in candidates:
         advance(c, 0, config.screen_iterations if several else levels[0][1])
-    screen_costs = [c.rank_cost for c in candidates]
-    screened = [(c.camera.world_to_cam @ c.T, c.rank_cost) for c in candidates]
-    candidates.sort(key=lambda c: c.rank_cost)
+    screen_costs = [c.cost for c in candidates]
+    screened = [(c.camera.world_to_cam @ c.T, c.cost) for c in candidates]
+    candidates.sort(key=lambda c: c.cost)
     next_level = 1
     if several and len(levels) == 1:  # no second level to compare at: finish this one
         advance(candidates[0], 0, levels[0][1] - config.screen_iterations)
@@ -351,7 +350,7 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
         candidates = candidates[:config.finalists]
         for c in candidates:
             advance(c, 1, levels[1][1])
-        candidates.sort(key=lambda c: c.rank_cost)
+        candidates.sort(key=lambda c: c.cost)
         next_level = 2
     best = candidates[0]
     for li in range(next_level, len(levels)):
