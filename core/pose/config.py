@@ -52,6 +52,13 @@ class RefineConfig:
     damping: float = 1e-3
     tolerance: float = 1e-5  # stop a level when the step is below this
     max_trials: int = 4  # damping increases per LM iteration before giving up
+    # each level renders at this many times its side (at most the query's own) and shrinks
+    # the render as the query is shrunk (core.pose.lm.Level). A trained bar's 32 px render,
+    # opacities scaled by cloud_at_scale, differed from its 128 px render shrunk by 0.0034
+    # (mean square; the shrunk render and query differ by 0.000005 at the truth): good views
+    # refined from their true poses walked 0.04 rad away at 32 px, and a missing piece's
+    # pull added to that bias. At 2x the bias falls 8x (docs/RESULTS.md, twenty-fourth session)
+    supersample: int = 2
     max_renders: int = 320  # budget per query: bounds the latency of hard queries
     # per level: "flow" (image gradient x depth from the same render, no extra render) or
     # "fd" (finite differences, 6 more renders per iteration, the exact linearisation)
@@ -92,6 +99,8 @@ class RefineConfig:
                 == len(self.jacobians)):
             raise ValueError("levels, iterations, blur_sigma and jacobians need one entry per "
                              "level")
+        if self.supersample < 1:
+            raise ValueError(f"supersample must be at least 1, got {self.supersample}")
         if self.repeat_unconverged < 0:
             raise ValueError(f"repeat_unconverged must be at least 0, got {self.repeat_unconverged}")
         if (any(len(sc) != 2 or min(sc) < 0 or max(sc) < 1 for sc in self.turn_screens)

@@ -81,13 +81,20 @@ class Level:
     """One resolution level: the camera at that size, the blurred query and the per-pixel
     weights of the residual (1, or 0 where :meth:`mask_outliers` found a defect-like
     blob). ``pose``: the world-to-camera the level starts from (default ``camera``'s), at
-    which the shrunk cloud's opacities are set (:func:`cloud_at_scale`)."""
+    which the shrunk cloud's opacities are set (:func:`cloud_at_scale`). Each render is
+    made at ``supersample`` times the level's side (at most ``camera``'s own) and shrunk
+    to it like the query (:func:`resize_image`; alpha and depth too, for the flow
+    Jacobian): the shrunk cloud alone renders a trained part too dark and thick at 32 px
+    (:attr:`RefineConfig.supersample`)."""
 
     def __init__(self, cloud, camera: Camera, query: Tensor, side: int, sigma: float, background,
-                 pose: Tensor | None = None):
+                 pose: Tensor | None = None, supersample: int = 1):
         self.background, self.sigma = background, sigma
         self.camera = level_camera(camera, side)
-        self.cloud = cloud_at_scale(cloud, self.camera.width / camera.width, self.camera, pose)
+        full = max(camera.width, camera.height)
+        self.render_camera = level_camera(camera, min(side * supersample, full))
+        self.cloud = cloud_at_scale(cloud, self.render_camera.width / camera.width,
+                                    self.render_camera, pose)
         q = resize_image(query, self.camera.width, self.camera.height)
         self.target = self._blur(q).reshape(-1)
         self.weight: Tensor | None = None  # [P] or None (all ones)
@@ -104,7 +111,11 @@ class Level:
         """Weighted residual ``[P]`` (blurred render minus blurred query) of one render at
         ``viewmat``, and that render."""
         self.renders += 1
-        out = render(self.cloud, self.camera, self.background, viewmat=viewmat)
+        out = render(self.cloud, self.render_camera, self.background, viewmat=viewmat)
+        if self.render_camera.width != self.camera.width:
+            w, h = self.camera.width, self.camera.height
+            out = replace(out, image=resize_image(out.image, w, h),
+                          alpha=resize_image(out.alpha, w, h), depth=resize_image(out.depth, w, h))
         r = self._blur(out.image).reshape(-1) - self.target
         self.unweighted = r
         return (r if self.weight is None else r * self.weight), out
@@ -322,7 +333,7 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
             return
         side, _, sigma, jac = levels[level_index]
         level = Level(cloud, c.camera, query, side, sigma, background,
-                      c.camera.world_to_cam @ c.T)
+                      c.camera.world_to_cam @ c.T, config.supersample)
         mask = level_index in masking
         c.state.renders_before = renders
         robust = level_index >= config.robust_from_level

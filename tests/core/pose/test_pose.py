@@ -40,6 +40,27 @@ def test_a_shrunk_level_renders_like_the_full_render_shrunk():
     assert cloud_at_scale(cloud, 1.0, full) is cloud
 
 
+def test_a_supersampled_level_renders_the_full_render_shrunk():
+    """A coarse level rendered at twice its side and shrunk is closer to the query shrunk
+    from the full render than the shrunk cloud's own render; at the query's size it is
+    that shrunk render exactly, alpha and depth shrunk alike."""
+    g = torch.Generator().manual_seed(4)
+    pts = torch.randn(3000, 3, generator=g) * 0.4
+    cloud = GaussianCloud.from_points(pts, torch.rand(3000, 3, generator=g), 0.006, opacity=0.6)
+    full = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 128, 128)
+    with torch.no_grad():
+        query = render(cloud, full).image
+        errors = {}
+        for k in (1, 2, 4):
+            level = Level(cloud, full, query, 32, 0.0, torch.ones(3), supersample=k)
+            r, out = level.evaluate(full.world_to_cam)
+            assert out.image.shape[-2:] == out.alpha.shape[-2:] == out.depth.shape[-2:] == (32, 32)
+            errors[k] = float(r.pow(2).mean())
+    assert errors[4] < 1e-10 < errors[2] < 0.7 * errors[1], errors
+    with pytest.raises(ValueError, match="supersample"):
+        RefineConfig(supersample=0)
+
+
 def perturbed_case():
     """(cloud, start camera, truth world_to_cam, query): the blob scene seen from a pose
     0.07 rad and 0.11 from ``start`` (twist: rotation first), 48 px."""
@@ -53,11 +74,12 @@ def perturbed_case():
 
 
 @pytest.mark.parametrize("jacobians", [("flow", "fd"), ("flow", "flow"), ("fd", "fd")])
-def test_lm_refinement_recovers_a_small_perturbation(jacobians):
+@pytest.mark.parametrize("supersample", [1, 2])
+def test_lm_refinement_recovers_a_small_perturbation(jacobians, supersample):
     cloud, start, truth, query = perturbed_case()
     before = pose_errors(start.cam_to_world, torch.linalg.inv(truth))
     config = RefineConfig(levels=(24, 48), iterations=(10, 6), blur_sigma=(1.0, 0.5),
-                          jacobians=jacobians)
+                          jacobians=jacobians, supersample=supersample)
     res = refine(cloud, [start], query, config)
     rot, trans = pose_errors(res.cam_to_world, torch.linalg.inv(truth))
     assert before[0] > 0.05
