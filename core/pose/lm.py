@@ -84,8 +84,8 @@ class Level:
     which the shrunk cloud's opacities are set (:func:`cloud_at_scale`). Each render is
     made at ``supersample`` times the level's side (at most ``camera``'s own) and shrunk
     to it like the query (:func:`resize_image`; alpha and depth too, for the flow
-    Jacobian): the shrunk cloud alone renders a trained part too dark and thick at 32 px
-    (:attr:`RefineConfig.supersample`)."""
+    Jacobian): the shrunk cloud alone renders a trained part at 32 px unlike its full
+    render shrunk (:attr:`RefineConfig.supersample`)."""
 
     def __init__(self, cloud, camera: Camera, query: Tensor, side: int, sigma: float, background,
                  pose: Tensor | None = None, supersample: int = 1):

@@ -42,8 +42,8 @@ def test_a_shrunk_level_renders_like_the_full_render_shrunk():
 
 def test_a_supersampled_level_renders_the_full_render_shrunk():
     """A coarse level rendered at twice its side and shrunk is closer to the query shrunk
-    from the full render than the shrunk cloud's own render; at the query's size it is
-    that shrunk render exactly, alpha and depth shrunk alike."""
+    from the full render than the shrunk cloud's own render; rendered at the query's size
+    it is that shrunk render exactly; alpha and depth are shrunk to the level too."""
     g = torch.Generator().manual_seed(4)
     pts = torch.randn(3000, 3, generator=g) * 0.4
     cloud = GaussianCloud.from_points(pts, torch.rand(3000, 3, generator=g), 0.006, opacity=0.6)
