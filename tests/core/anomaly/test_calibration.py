@@ -183,9 +183,13 @@ def test_pseudo_calibration_keeps_its_operating_point(tiny_model):
     assert np.sum(np.asarray(normals) > f1_t) <= max(1, 0.05 * len(normals))  # the budget
     assert np.median(normals) < f1_t  # above the bulk of the normals
     # the F1 threshold is the lowest one the false-alarm budget allows, or one that
-    # catches some pseudo-defects: nothing between it and the next normal below catches more
+    # catches some pseudo-defects: nothing between it and the next normal below (or the
+    # normals' tail bound, the lowest threshold allowed, where that is higher) catches more
     below = [s for s in normals if s <= f1_t]
-    assert not [d for d in defects if max(below) < d <= f1_t]
+    tail = cal.get("tail_bound")
+    assert tail is None or f1_t >= tail
+    lowest = max(max(below), tail if tail is not None else -np.inf)
+    assert not [d for d in defects if lowest < d <= f1_t], (lowest, f1_t, tail)
     # the threshold in force: that one, capped by median + 6 robust sigmas of the normals
     assert cal["image_threshold"] == min(f1_t, cal["robust_threshold"])
     assert cal["robust_threshold"] == pytest.approx(robust_threshold(normals))
