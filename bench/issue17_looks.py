@@ -1,10 +1,11 @@
 # ruff: noqa: E501  (a measurement script of a closing note)
 """Every pose the detector compares for a query (first pose, re-refined, each look), with its
 rotation error to the truth, agreement, uncovered part and drawn-on-background pixel counts;
-and the pose refined from the true camera.
+and the pose refined from the true camera, unmasked and with the coarse levels masked.
     python bench/issue17_looks.py MODEL CLASS TYPE[,TYPE...]
 """
 import sys
+from dataclasses import replace
 
 import torch
 
@@ -45,4 +46,7 @@ for it in load_test_items(sys.argv[2], det.working_size):
     ft = refine(det.cloud, [start], query, det.config.refine, det.background)
     ct = orig(det, query, ft, alpha)
     line.append(f"|| from truth {err(ft):.3f} a {pose_agreement(ct.query, ct.rendered):.3f} u/d {counts(ct)}")
+    fm = refine(det.cloud, [start], query, replace(det.config.refine, coarse_outliers=True), det.background)
+    cm = orig(det, query, fm, alpha)
+    line.append(f"masked {err(fm):.3f} a {pose_agreement(cm.query, cm.rendered):.3f} u/d {counts(cm)}")
     print(" ".join(line), flush=True)

@@ -65,6 +65,10 @@ class DetectConfig:
     # levels) and keep that pose where its render agrees with at least as many of the part's
     # pixels (the rule of every look again at a pose: Detector.locate)
     masks_when_uncertain: bool = True
+    # the masked search refines this many of the screened starts through every level and
+    # keeps the lowest cost at the last one (RefineConfig.finalists_to_end); None: as the
+    # first search (the best finalist after the second level goes on alone)
+    masked_finalists: int | None = 4
     # where the pose agreement is below the calibrated uncertain level, try turns of the pose
     # about the part's long axis (core.pose.long_axis: a missing piece pulls a thin part's
     # pose round it) and keep a better one
@@ -81,6 +85,8 @@ class DetectConfig:
                              f"one of {FEATURE_DISTANCES}")
         if self.rgb_shift < 0:
             raise ValueError(f"rgb_shift must be >= 0, got {self.rgb_shift}")
+        if self.masked_finalists is not None and self.masked_finalists < 1:
+            raise ValueError(f"masked_finalists must be >= 1 or None, got {self.masked_finalists}")
 
 
 @dataclass
@@ -303,7 +309,9 @@ class Detector:
         agreement then is below the calibrated uncertain level, the pose is searched again
         from the coarse starts with the defect blobs masked at the coarse levels too
         (``masks_when_uncertain``, ``timings["masked"]``: a missing piece pulls a thin part's
-        pose round at the unmasked coarse levels); where it is still below that level
+        pose round at the unmasked coarse levels), each start refined through every level
+        (``masked_finalists``: the screening at 32 px ranks a missing piece's right start
+        too low); where it is still below that level
         (``turn_when_uncertain``), small turns of the pose about the part's long axis are
         tried (:func:`core.pose.long_axis.turn_about_long_axis`, ``timings["turn"]``); where
         it is still below the second-look level (``sides_when_doubtful``), the pose's other
@@ -334,6 +342,10 @@ class Detector:
             timings["rerefine"] = time.perf_counter() - t1
             c = compared(pose)
         masked = replace(self.config.refine, coarse_outliers=True)
+        if self.config.masked_finalists is not None:
+            n = self.config.masked_finalists  # the render budget grows with the finalists
+            masked = replace(masked, finalists=n, finalists_to_end=True,
+                             max_renders=masked.max_renders * n // masked.finalists)
         side = max(query.shape[-2:])
 
         def search_masked(cloud, camera, p: PoseResult, q: Tensor, config, background):

@@ -42,6 +42,9 @@ class RefineConfig:
     # searches again with it only where it doubts the pose (DetectConfig.
     # masks_when_uncertain; docs/RESULTS.md, twenty-third session)
     coarse_outliers: bool = False
+    # every finalist runs every level and the lowest photometric loss at the working size
+    # wins (instead of the best after the second level going on alone)
+    finalists_to_end: bool = False
     # from level robust_from_level on (after the screening), the residual is weighed by the
     # Cauchy loss of this scale (intensity of the blurred images; None: plain squares), so
     # that a defect the blob mask misses (a missing part at the coarse levels, a faint

@@ -355,16 +355,26 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
     screened = [(c.camera.world_to_cam @ c.T, c.cost) for c in candidates]
     candidates.sort(key=lambda c: c.cost)
     next_level = 1
+    finish = 1  # the best candidate goes on from this level
     if several and len(levels) == 1:  # no second level to compare at: finish this one
         advance(candidates[0], 0, levels[0][1] - config.screen_iterations)
-    elif several:  # the finalists run the second level; the best of them goes on
+    elif several:  # the finalists run the second level (or all); the best of them goes on
         candidates = candidates[:config.finalists]
+        finish = len(levels) if config.finalists_to_end else 2
         for c in candidates:
-            advance(c, 1, levels[1][1])
+            for li in range(1, finish):
+                advance(c, li, levels[li][1])
+        if config.finalists_to_end:  # the photometric loss at the working size chooses
+            with torch.no_grad():
+                for c in candidates:
+                    c.cost = float(photometric_loss(render(
+                        cloud, c.camera, background, viewmat=c.camera.world_to_cam @ c.T).image,
+                        query))
+            renders += len(candidates)
         candidates.sort(key=lambda c: c.cost)
         next_level = 2
     best = candidates[0]
-    for li in range(next_level, len(levels)):
+    for li in range(finish, len(levels)):
         advance(best, li, levels[li][1])
     masked_from = config.outlier_from_level  # the working size, masked or not
     for _ in range(config.repeat_unconverged if masked_from is not None else 0):

@@ -40,6 +40,8 @@ def test_a_calibration_keeps_its_rgb_shift(tiny_model):
     assert Detector(model).rgb_shift == 0
     with pytest.raises(ValueError, match="rgb_shift"):
         DetectConfig(rgb_shift=-1)
+    with pytest.raises(ValueError, match="masked_finalists"):
+        DetectConfig(masked_finalists=0)
 
 
 def test_an_obvious_defect_scores_above_every_good_image(tiny_model, tiny_class):

@@ -1,5 +1,6 @@
 import math
 from dataclasses import replace
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -294,6 +295,48 @@ def test_finalists_are_chosen_at_the_second_level(monkeypatch):
     assert set(scales) == {(16, None), (32, 0.1), (48, 0.1)}
     one = refine(cloud, starts, torch.ones(3, 48, 48), replace(config, finalists=1))
     assert one.hypothesis == 2  # the screening's choice when there is no second round
+
+
+def test_finalists_run_to_the_end_and_the_photometric_loss_chooses(monkeypatch):
+    """With ``finalists_to_end`` every finalist runs every level, and the lowest photometric
+    loss at the working size wins: here start 3 is lowest at the second level (where the
+    default would choose it) and start 2 has the lowest loss."""
+    import core.pose.lm as refine_module
+
+    costs = {16: [0.3, 0.2, 0.1, 0.4], 32: [0.9, 0.5, 0.8, 0.0], 48: [0.9, 0.6, 0.2, 0.9]}
+    losses = [0.5, 0.4, 0.1, 0.3]  # per start, read off the render's planted brightness
+    calls = []
+
+    def fake(level, w2c, T, config, max_iter, state, jacobian, mask_outliers=False):
+        i = int(w2c[0, 3].item())
+        calls.append((level.camera.width, i))
+        c = costs[level.camera.width][i]
+        return T, 1.0 - c, c, True, 0.0
+
+    def fake_render(cloud, camera, background, viewmat=None):
+        i = int((camera.world_to_cam if viewmat is None else viewmat)[0, 3].item())
+        return SimpleNamespace(image=torch.full((3, 48, 48), float(i)))
+
+    monkeypatch.setattr(refine_module, "lm_iterations", fake)
+    monkeypatch.setattr(refine_module, "render", fake_render)
+    monkeypatch.setattr(refine_module, "photometric_loss", lambda img, q: losses[int(img[0, 0, 0])])
+    cloud = blob_scene(50)
+    base = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    starts = []
+    for i in range(4):
+        w2c = base.world_to_cam.clone()
+        w2c[0, 3] = float(i)
+        starts.append(base.with_pose(w2c))
+    config = RefineConfig(levels=(16, 32, 48), iterations=(6, 4, 2), blur_sigma=(1, 1, 0),
+                          jacobians=("flow", "flow", "fd"), finalists=4,
+                          outlier_from_level=None)
+    assert refine(cloud, starts, torch.ones(3, 48, 48), config).hypothesis == 3
+    calls.clear()
+    res = refine(cloud, starts, torch.ones(3, 48, 48), replace(config, finalists_to_end=True))
+    assert res.hypothesis == 2 and res.loss == 0.1
+    # screening, then each finalist in its screening order through both later levels
+    assert calls == [(16, 0), (16, 1), (16, 2), (16, 3), (32, 2), (48, 2), (32, 1), (48, 1),
+                     (32, 0), (48, 0), (32, 3), (48, 3)]
 
 
 def test_outlier_mask_keeps_thin_edges_and_drops_blobs():
