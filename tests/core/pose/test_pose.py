@@ -257,6 +257,22 @@ def test_blobs_are_masked_only_at_levels_finer_than_the_unmasked_ones():
     assert list(masked_levels(RefineConfig(), 128)) == [2, 3]
 
 
+def planted_starts():
+    """A small cloud, four starts with their index planted in the translation's x (for
+    fakes to read), and a three-level configuration with two finalists."""
+    cloud = blob_scene(50)
+    base = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
+    starts = []
+    for i in range(4):
+        w2c = base.world_to_cam.clone()
+        w2c[0, 3] = float(i)
+        starts.append(base.with_pose(w2c))
+    config = RefineConfig(levels=(16, 32, 48), iterations=(6, 4, 2), blur_sigma=(1, 1, 0),
+                          jacobians=("flow", "flow", "fd"), finalists=2,
+                          outlier_from_level=None)
+    return cloud, starts, config
+
+
 def test_finalists_are_chosen_at_the_second_level(monkeypatch):
     """Screening ranks the starts at the first level; the ``finalists`` lowest run the
     second level, and the lowest there goes on, even if it screened worse. The ranking is
@@ -276,16 +292,7 @@ def test_finalists_are_chosen_at_the_second_level(monkeypatch):
         return T, 1.0 - unmasked, unmasked, True, 0.0
 
     monkeypatch.setattr(refine_module, "lm_iterations", fake)
-    cloud = blob_scene(50)
-    base = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
-    starts = []
-    for i in range(4):
-        w2c = base.world_to_cam.clone()
-        w2c[0, 3] = float(i)
-        starts.append(base.with_pose(w2c))
-    config = RefineConfig(levels=(16, 32, 48), iterations=(6, 4, 2), blur_sigma=(1, 1, 0),
-                          jacobians=("flow", "flow", "fd"), finalists=2,
-                          outlier_from_level=None)
+    cloud, starts, config = planted_starts()
     res = refine(cloud, starts, torch.ones(3, 48, 48), config)
     assert res.diagnostics.screen_costs == [0.3, 0.2, 0.1, 0.4]  # in the starts' order
     # screening of all four, then the two lowest (2, then 1) at 32 px, then 1 goes on
@@ -320,16 +327,8 @@ def test_finalists_run_to_the_end_and_the_photometric_loss_chooses(monkeypatch):
     monkeypatch.setattr(refine_module, "lm_iterations", fake)
     monkeypatch.setattr(refine_module, "render", fake_render)
     monkeypatch.setattr(refine_module, "photometric_loss", lambda img, q: losses[int(img[0, 0, 0])])
-    cloud = blob_scene(50)
-    base = Camera.look_at([0, -4, 1], [0, 0, 0], [0, 0, 1], math.radians(40), 48, 48)
-    starts = []
-    for i in range(4):
-        w2c = base.world_to_cam.clone()
-        w2c[0, 3] = float(i)
-        starts.append(base.with_pose(w2c))
-    config = RefineConfig(levels=(16, 32, 48), iterations=(6, 4, 2), blur_sigma=(1, 1, 0),
-                          jacobians=("flow", "flow", "fd"), finalists=4,
-                          outlier_from_level=None)
+    cloud, starts, config = planted_starts()
+    config = replace(config, finalists=4)
     assert refine(cloud, starts, torch.ones(3, 48, 48), config).hypothesis == 3
     calls.clear()
     res = refine(cloud, starts, torch.ones(3, 48, 48), replace(config, finalists_to_end=True))
