@@ -66,8 +66,8 @@ class DetectConfig:
     # pixels (the rule of every look again at a pose: Detector.locate)
     masks_when_uncertain: bool = True
     # the masked search refines this many of the screened starts through every level and
-    # keeps the lowest cost at the last one (RefineConfig.finalists_to_end); None: as the
-    # first search (the best finalist after the second level goes on alone)
+    # keeps the lowest photometric loss (RefineConfig.finalists_to_end), its render budget
+    # grown as much; None: as the first search (the best after the second level goes on)
     masked_finalists: int | None = 4
     # where the pose agreement is below the calibrated uncertain level, try turns of the pose
     # about the part's long axis (core.pose.long_axis: a missing piece pulls a thin part's

@@ -314,7 +314,8 @@ class _Candidate:
     camera: Camera
     T: Tensor  # [4, 4], the refined world_to_cam is camera.world_to_cam @ T
     state: LMState
-    cost: float = float("inf")  # the last level's, without its mask: what ranks candidates
+    cost: float = float("inf")  # the last level's, without its mask, or with
+    # finalists_to_end at the end the photometric loss: what ranks candidates
     converged: bool = False
 
 
