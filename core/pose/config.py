@@ -45,11 +45,6 @@ class RefineConfig:
     # every finalist runs every level and the lowest photometric loss at the working size
     # wins (instead of the best after the second level going on alone)
     finalists_to_end: bool = False
-    # where the finalists all lie within this many rad of the lowest screened start, the
-    # lowest start beyond it runs the second level too (None: never). A thin part half a
-    # turn round looks alike at 32 px: on a bar whose screening ranked three end-to-end
-    # flips first, no finalist was in the right basin (docs/RESULTS.md, twenty-seventh session)
-    other_basin_finalist: float | None = 1.0
     # from level robust_from_level on (after the screening), the residual is weighed by the
     # Cauchy loss of this scale (intensity of the blurred images; None: plain squares), so
     # that a defect the blob mask misses (a missing part at the coarse levels, a faint
@@ -96,9 +91,6 @@ class RefineConfig:
     def __post_init__(self) -> None:
         if self.method not in ("lm", "paper"):
             raise ValueError(f"unknown refinement method {self.method!r}: 'lm' or 'paper'")
-        if self.other_basin_finalist is not None and not self.other_basin_finalist > 0:
-            raise ValueError("other_basin_finalist must be positive or None, got "
-                             f"{self.other_basin_finalist}")
         if self.finalists < 1:
             raise ValueError(f"finalists must be at least 1, got {self.finalists}")
         if self.outlier_width < 1 or self.outlier_width % 2 == 0 or not self.outlier_threshold > 0:

@@ -319,21 +319,6 @@ class _Candidate:
     converged: bool = False
 
 
-def _finalists(ranked: list[_Candidate], config: RefineConfig) -> list[_Candidate]:
-    """The finalists among the screened candidates ``ranked`` (lowest cost first): the
-    ``config.finalists`` lowest and, where all of them lie within
-    ``config.other_basin_finalist`` rad of the lowest, also the lowest start beyond that."""
-    chosen, sep = ranked[:config.finalists], config.other_basin_finalist
-    if sep is None:
-        return chosen
-    c2w = lambda c: torch.linalg.inv((c.camera.world_to_cam @ c.T).double())  # noqa: E731
-    ref = c2w(ranked[0])
-    far = [c for c in ranked if pose_errors(c2w(c), ref)[0] >= sep]
-    if far and not any(f is c for f in far for c in chosen):
-        chosen = chosen + far[:1]
-    return chosen
-
-
 def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, background) -> PoseResult:
     starts = [c.to(cloud.device) for c in starts]
     side = max(starts[0].width, starts[0].height)
@@ -375,7 +360,7 @@ def refine_lm(cloud, starts: list[Camera], query, config: RefineConfig, backgrou
     if several and len(levels) == 1:  # no second level to compare at: finish this one
         advance(candidates[0], 0, levels[0][1] - config.screen_iterations)
     elif several:  # the finalists run the second level (or all); the best of them goes on
-        candidates = _finalists(candidates, config)
+        candidates = candidates[:config.finalists]
         finish = len(levels) if config.finalists_to_end else 2
         for c in candidates:
             for li in range(1, finish):

@@ -25,10 +25,7 @@ Methods:
   Several hypotheses: each runs ``screen_iterations`` at the coarsest level; the
   ``finalists`` lowest then run the second level, and the lowest of them goes on (at
   32 px alone, a pose turned by 60-90 deg can fit a near-symmetric object better than the
-  right one). Where they all lie near the lowest, the lowest start in another basin
-  (``other_basin_finalist`` rad away) runs the second level with them: a thin part turned
-  end to end screens alike at 32 px, and the right start can be screened below two flips.
-  Each level first leaves out the blobs where the render and the query
+  right one). Each level first leaves out the blobs where the render and the query
   disagree (:meth:`core.pose.lm.Level.mask_outliers`): a missing brick or a burr would
   otherwise pull the pose towards hiding it. That is done from ``outlier_from_level`` on
   (the working size) and, with ``coarse_outliers``, at the coarse levels before it too:

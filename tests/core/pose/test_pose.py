@@ -164,8 +164,6 @@ def test_refine_config_checks_its_levels():
         RefineConfig(levels=(16,), iterations=(6,), blur_sigma=(1.0,), jacobians=("ad",))
     with pytest.raises(ValueError, match="finalists"):
         RefineConfig(finalists=0)
-    with pytest.raises(ValueError, match="other_basin_finalist"):
-        RefineConfig(other_basin_finalist=0.0)
     with pytest.raises(ValueError, match="outlier_width"):
         RefineConfig(outlier_width=4)
     with pytest.raises(ValueError, match="robust_scale"):
@@ -338,46 +336,6 @@ def test_finalists_run_to_the_end_and_the_photometric_loss_chooses(monkeypatch):
     # screening, then each finalist in its screening order through both later levels
     assert calls == [(16, 0), (16, 1), (16, 2), (16, 3), (32, 2), (48, 2), (32, 1), (48, 1),
                      (32, 0), (48, 0), (32, 3), (48, 3)]
-
-
-def test_a_finalist_is_taken_from_another_basin(monkeypatch):
-    """With ``other_basin_finalist`` the lowest screened start at least that far (rad) from
-    the lowest also runs the second level where the ``finalists`` lowest all lie near the
-    lowest: here the half-turned start 3 beside starts 2 and 1, and it wins at 32 px.
-    Where one of the finalists lies beyond, or no start does, nothing is added."""
-    import core.pose.lm as refine_module
-    from core.pose.long_axis import turned
-
-    costs = {16: [0.3, 0.2, 0.1, 0.4], 32: [0.9, 0.5, 0.8, 0.0]}
-    calls = []
-
-    def fake(level, w2c, T, config, max_iter, state, jacobian, mask_outliers=False):
-        i = int(round(w2c[0, 3].item()))
-        calls.append((level.camera.width, i))
-        c = costs.get(level.camera.width, [0.0] * 4)[i]
-        return T, 1.0 - c, c, True, 0.0
-
-    monkeypatch.setattr(refine_module, "lm_iterations", fake)
-    cloud, starts, config = planted_starts()
-
-    def half_turned(i):
-        w2c = turned(starts[i].world_to_cam, torch.zeros(3), torch.tensor([0.0, 0.0, 1.0]),
-                     math.pi)
-        w2c[0, 3] = float(i)  # the index stays readable, half a turn from the others
-        return starts[i].with_pose(w2c)
-
-    query = torch.ones(3, 48, 48)
-    res = refine(cloud, starts[:3] + [half_turned(3)], query, config)
-    assert calls[4:] == [(32, 2), (32, 1), (32, 3), (48, 3)] and res.hypothesis == 3
-    calls.clear()
-    refine(cloud, starts[:3] + [half_turned(3)], query, replace(config, other_basin_finalist=None))
-    assert calls[4:] == [(32, 2), (32, 1), (48, 1)]
-    calls.clear()
-    refine(cloud, [starts[0], half_turned(1)] + starts[2:], query, config)
-    assert calls[4:] == [(32, 2), (32, 1), (48, 1)]  # 1 is the other basin already
-    calls.clear()
-    refine(cloud, starts, query, config)
-    assert calls[4:] == [(32, 2), (32, 1), (48, 1)]
 
 
 def test_outlier_mask_keeps_thin_edges_and_drops_blobs():
