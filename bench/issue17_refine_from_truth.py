@@ -5,10 +5,11 @@ Cauchy after the screening, blob masks from ``outlier_from_level``) is printed a
 and at the pose the refinement ended at, with the working-size photometric loss and the pose
 agreement (``core.anomaly.detect.pose_agreement``) of both.
 
-    python bench/issue17_refine_from_truth.py MODEL CLASS_DIR NAME,NAME,... [ofl=N]
+    python bench/issue17_refine_from_truth.py MODEL CLASS_DIR NAME,NAME,... [ofl=N] [width=N]
 
 NAME: a substring of the test image's name (``Missing/1``); ``ofl=N`` refines with
-``RefineConfig.outlier_from_level = N``. OMP_NUM_THREADS sets the torch threads (2 when unset).
+``RefineConfig.outlier_from_level = N``, ``width=N`` with
+``RefineConfig.outlier_width = N`` (odd). OMP_NUM_THREADS sets the torch threads (2 when unset).
 """
 import os
 import sys
@@ -32,6 +33,8 @@ for arg in sys.argv[4:]:
     key, _, value = arg.partition("=")
     if key == "ofl":
         cfg = replace(cfg, outlier_from_level=int(value))
+    elif key == "width":
+        cfg = replace(cfg, outlier_width=int(value))
 names = sys.argv[3].split(",")
 items = [it for it in load_test_items(sys.argv[2], det.working_size) if any(n in it.name for n in names)]
 for it in items:
