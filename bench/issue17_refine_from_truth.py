@@ -9,7 +9,8 @@ agreement (``core.anomaly.detect.pose_agreement``) of both.
 
 NAME: a substring of the test image's name (``Missing/1``); ``ofl=N`` refines with
 ``RefineConfig.outlier_from_level = N``, ``width=N`` with
-``RefineConfig.outlier_width = N`` (odd). OMP_NUM_THREADS sets the torch threads (2 when unset).
+``RefineConfig.outlier_width = N`` (odd), ``ss=N`` with ``RefineConfig.supersample = N``.
+The level costs are those of renders supersampled as the refinement makes them. OMP_NUM_THREADS sets the torch threads (2 when unset).
 """
 import os
 import sys
@@ -33,6 +34,8 @@ for arg in sys.argv[4:]:
     key, _, value = arg.partition("=")
     if key == "ofl":
         cfg = replace(cfg, outlier_from_level=int(value))
+    elif key == "ss":
+        cfg = replace(cfg, supersample=int(value))
     elif key == "width":
         cfg = replace(cfg, outlier_width=int(value))
 names = sys.argv[3].split(",")
@@ -51,7 +54,8 @@ for it in items:
           f"agreement truth {agree[0]:.3f} / found {agree[1]:.3f}; photometric loss "
           f"{loss[0]:.4f} / {loss[1]:.4f}")
     for li, (side, _, sigma, _) in enumerate(lm.levels_for(cfg, max(det.working_size))):
-        level = lm.Level(det.cloud, start, q, side, sigma, det.background, truth.world_to_cam)
+        level = lm.Level(det.cloud, start, q, side, sigma, det.background, truth.world_to_cam,
+                         cfg.supersample)
         costs = []
         for pose in (truth.world_to_cam, found.world_to_cam):
             r, _ = level.evaluate(pose)

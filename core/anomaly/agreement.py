@@ -11,6 +11,11 @@ both ``median - max(UNCERTAIN_Z robust sigmas, floor)`` (:func:`uncertain_level`
   tuning parts no right pose of 149 agreed less than 0.957, while a totem's pose a quarter
   turn off agreed 0.902, above its uncertain level of 0.896 (docs/RESULTS.md, twenty-first
   and twenty-second sessions).
+
+A third, the *restart* level (:func:`restart_level`), is ``median - RESTART_Z robust
+sigmas``, never below the second-look level: below it the detector refines the coarse
+starts again at the working size (:mod:`core.pose.restarts`) and keeps the result that
+:func:`most_agreeing` picks.
 """
 
 from __future__ import annotations
@@ -27,6 +32,12 @@ UNCERTAIN_Z = 4.0  # levels at median - max(z robust sigmas, floor) of the norma
 UNCERTAIN_FLOOR = 0.1
 SECOND_LOOK_FLOOR = 0.05
 UNCERTAIN_RANGE = (0.3, 0.95)
+RESTART_Z = 1.0
+# a restarted pose may have up to this many times the lowest photometric loss of the poses
+# compared: a right pose with its missing piece showing costs more than a wrong one that
+# hides it (the seed-97 bar's Missing/9: 0.0046 against 0.0034), an end-to-end flip 5-15
+# times more (docs/RESULTS.md, twenty-eighth session)
+RESTART_LOSS_RATIO = 1.6
 
 
 def pose_agreement(query: Tensor, rendered: Tensor) -> float:
@@ -46,15 +57,16 @@ def pose_agreement(query: Tensor, rendered: Tensor) -> float:
     return float(agree[fg].float().mean())
 
 
-def uncertain_level(agreements, floor: float = UNCERTAIN_FLOOR) -> float:
+def uncertain_level(agreements, floor: float = UNCERTAIN_FLOOR, z: float = UNCERTAIN_Z
+                    ) -> float:
     """The pose agreement below which an answer is "uncertain" (or, with
     ``floor=SECOND_LOOK_FLOOR``, gets the second look), from the calibration normals'
-    ``agreements``: median - max(:data:`UNCERTAIN_Z` robust sigmas, ``floor``), clipped to
+    ``agreements``: median - max(``z`` robust sigmas, ``floor``), clipped to
     :data:`UNCERTAIN_RANGE`."""
     a = np.asarray(agreements, dtype=np.float64)
     med = float(np.median(a))
     sigma = 1.4826 * float(np.median(np.abs(a - med)))
-    return float(np.clip(med - max(UNCERTAIN_Z * sigma, floor), *UNCERTAIN_RANGE))
+    return float(np.clip(med - max(z * sigma, floor), *UNCERTAIN_RANGE))
 
 
 def second_look_level(agreements, uncertain_below: float | None) -> float | None:
@@ -64,3 +76,25 @@ def second_look_level(agreements, uncertain_below: float | None) -> float | None
     if not agreements:
         return uncertain_below
     return max(uncertain_level(agreements, SECOND_LOOK_FLOOR), uncertain_below or 0.0)
+
+
+def restart_level(agreements, second_look_below: float | None) -> float | None:
+    """The pose agreement below which the detector restarts the coarse starts at the
+    working size: the normals' ``agreements`` at :data:`RESTART_Z` robust sigmas below
+    their median (no floor; :func:`uncertain_level`), never below ``second_look_below``;
+    ``second_look_below`` itself without agreements."""
+    if not agreements:
+        return second_look_below
+    return max(uncertain_level(agreements, 0.0, RESTART_Z), second_look_below or 0.0)
+
+
+def most_agreeing(losses: list[float], agreements: list[float],
+                  ratio: float = RESTART_LOSS_RATIO) -> int:
+    """Index of the pose with the highest agreement among those whose photometric loss is at
+    most ``ratio`` times the lowest (the first such on a tie), of poses given as parallel
+    lists of ``losses`` and ``agreements``."""
+    if not losses or len(losses) != len(agreements):
+        raise ValueError("most_agreeing needs one agreement per loss, and at least one pose")
+    low = min(losses)
+    eligible = [k for k, loss in enumerate(losses) if loss <= ratio * low]
+    return max(eligible, key=lambda k: (agreements[k], -k))

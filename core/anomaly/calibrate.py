@@ -39,7 +39,8 @@ From them:
   least 0.1): below it the pose search lost the part and the answer is "uncertain"; such
   calibration images are left out of the thresholds below. The detector's second-look
   level (at least 0.05 below the median, :func:`core.anomaly.agreement.second_look_level`)
-  is derived from the same stored agreements (``pose_agreement_normal``);
+  and its restart level (:func:`core.anomaly.agreement.restart_level`) are derived from the
+  same stored agreements (``pose_agreement_normal``);
 * ``score_spread``: the robust spread of the normal scores (1.4826 MAD), for the
   normalised score.
 
@@ -62,7 +63,7 @@ from torch import Tensor
 
 from ..geometry.camera import Camera
 from ..io.views import View
-from .agreement import pose_agreement, second_look_level, uncertain_level
+from .agreement import pose_agreement, restart_level, second_look_level, uncertain_level
 from .detect import NORMAL_ERROR
 from .normal_error import NormalErrorField, field_values, splat_back
 from .pseudo import KINDS, pseudo_defect
@@ -243,9 +244,11 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
 
     cal["uncertain_below"] = uncertain_below
     # the pseudo-defects are located as the line's photos will be: a pose below these levels
-    # gets the detector's second looks (DetectConfig.sides_when_doubtful, turn_when_uncertain)
+    # gets the detector's second looks (DetectConfig.sides_when_doubtful, turn_when_uncertain,
+    # restarts_when_doubtful)
     detector.uncertain_below = uncertain_below
     detector.second_look_below = second_look_level(n_agree, uncertain_below)
+    detector.restart_below = restart_level(n_agree, detector.second_look_below)
     defects = []
     cloud = detector.cloud.to("cpu")
     # pseudo-defects, for the expected recall and the report always; round by round, so that

@@ -30,8 +30,9 @@ from ..io.model_dir import ProductModel
 from ..pose import CoarseConfig, CoarseSearch, PoseResult, RefineConfig, refine
 from ..pose.lm import masked_levels
 from ..pose.long_axis import other_sides, turn_about_long_axis
+from ..pose.restarts import restart_at_working_size
 from ..splat.raster import render
-from .agreement import pose_agreement, second_look_level
+from .agreement import most_agreeing, pose_agreement, restart_level, second_look_level
 from .exposure import Exposure, correct, correction_fits_better, fit_exposure, part_pixels
 from .features import FeatureExtractor
 from .normal_error import NormalErrorField
@@ -77,6 +78,12 @@ class DetectConfig:
     # one, core.anomaly.agreement), try the pose's other sides (RefineConfig.side_turns about
     # the long axis, core.pose.long_axis.other_sides) and keep a better fit
     sides_when_doubtful: bool = True
+    # where the pose agreement is below the calibrated restart level (at or above the
+    # second-look one, core.anomaly.agreement.restart_level), refine the coarse starts again
+    # at the working size only, masked (core.pose.restarts: the coarse levels pull a thin
+    # part with a missing end to a foreshortened pose), and keep the most agreeing result
+    # of a loss near the lowest (core.anomaly.agreement.most_agreeing)
+    restarts_when_doubtful: bool = True
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
     def __post_init__(self) -> None:
@@ -198,6 +205,9 @@ class Detector:
         # normals' agreements, so that calibrations from before it have it too
         self.second_look_below: float | None = second_look_level(
             cal.get("pose_agreement_normal"), self.uncertain_below)
+        # below this one the coarse starts are refined again at the working size (None: never)
+        self.restart_below: float | None = restart_level(
+            cal.get("pose_agreement_normal"), self.second_look_below)
         # weights of the map's terms (RGB, then each feature layer); None: the paper's 1s
         self.term_weights: list[float] | None = cal.get("term_weights")
         # the normal-error field the maps are divided by (None: calibrated without one)
@@ -316,10 +326,12 @@ class Detector:
         tried (:func:`core.pose.long_axis.turn_about_long_axis`, ``timings["turn"]``); where
         it is still below the second-look level (``sides_when_doubtful``), the pose's other
         sides (:func:`core.pose.long_axis.other_sides`, ``timings["sides"]``: the coarse
-        stage may start a near-symmetric part on the wrong one). Each look's pose replaces
-        the pose only where its render agrees with at least as many of the part's pixels: a
-        side that fits better on the whole image may just hide a missing piece (the tuning
-        bar's Missing/1, 0.14 -> 2.90 rad, agreement 0.93 -> 0.24)."""
+        stage may start a near-symmetric part on the wrong one); where it is still below the
+        restart level (``restarts_when_doubtful``), the coarse starts refined again at the
+        working size alone (:mod:`core.pose.restarts`, ``timings["restart"]``). Each look's
+        pose replaces the pose only where its render agrees with at least as many of the
+        part's pixels: a side that fits better on the whole image may just hide a missing
+        piece (the tuning bar's Missing/1, 0.14 -> 2.90 rad, agreement 0.93 -> 0.24)."""
         pose, timings = self.estimate_pose(query)
         timings["score"] = 0.0
 
@@ -352,13 +364,28 @@ class Detector:
             again, _ = self.estimate_pose(q, masked)
             return replace(again, renders=again.renders + p.renders)
 
+        def restart(cloud, camera, p: PoseResult, q: Tensor, config, background):
+            found = restart_at_working_size(cloud, camera, p, q, config, background)
+            if not found:
+                return p
+            pool = [p, *found]
+            with torch.no_grad():
+                agreements = [pose_agreement(q, render(cloud, camera.with_pose(r.world_to_cam),
+                                                       background).image.clamp(0, 1))
+                              for r in pool]
+            k = most_agreeing([r.loss for r in pool], agreements)
+            renders = sum(r.renders for r in pool) + len(pool)
+            return replace(pool[k], renders=renders, hypothesis=p.hypothesis,
+                           diagnostics=p.diagnostics)
+
         for enabled, level, look, stage in (
                 (self.config.masks_when_uncertain
                  and masked_levels(masked, side) != masked_levels(self.config.refine, side),
                  self.uncertain_below, search_masked, "masked"),
                 (self.config.turn_when_uncertain, self.uncertain_below, turn_about_long_axis,
                  "turn"),
-                (self.config.sides_when_doubtful, self.second_look_below, other_sides, "sides")):
+                (self.config.sides_when_doubtful, self.second_look_below, other_sides, "sides"),
+                (self.config.restarts_when_doubtful, self.restart_below, restart, "restart")):
             agreement = pose_agreement(c.query, c.rendered)
             if not enabled or level is None or agreement >= level:
                 continue

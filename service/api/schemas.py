@@ -268,7 +268,7 @@ class Detection(BaseModel):
     timings: dict[str, float] = Field(description="seconds per stage: decode, isolate, coarse, "
                                                   "refine, score, encode, wait, total; and "
                                                   "where the pose was looked at again: "
-                                                  "rerefine, masked, turn, sides")
+                                                  "rerefine, masked, turn, sides, restart")
     request_id: Optional[str] = None
 
 

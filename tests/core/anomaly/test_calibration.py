@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from core.anomaly import DetectConfig, Detector, normalize_score
-from core.anomaly.agreement import pose_agreement, second_look_level, uncertain_level
+from core.anomaly.agreement import (
+    pose_agreement,
+    restart_level,
+    second_look_level,
+    uncertain_level,
+)
 from core.anomaly.calibrate import (
     expected_recall,
     f1_threshold,
@@ -308,3 +313,12 @@ def test_more_pseudo_defect_rounds_begin_with_the_defects_of_fewer(model):
     assert 0 < len(one) < len(two) <= 2 * len(views) * len(KINDS)
     assert [d["score"] for d in two[:len(one)]] == pytest.approx([d["score"] for d in one])
     assert [d["kind"] for d in two[:len(one)]] == [d["kind"] for d in one]
+
+
+def test_the_restart_level_lies_one_robust_sigma_below_the_normals_median():
+    agree = [0.96, 0.93, 0.99, 0.9, 0.95]  # median 0.95, a robust sigma 1.4826 * 0.02
+    assert restart_level(agree, 0.9) == pytest.approx(0.95 - 1.4826 * 0.02)
+    assert restart_level(agree, 0.93) == 0.93  # never below the second-look level
+    tight = [0.99, 0.995, 0.998, 0.97, 0.985]
+    assert restart_level(tight, 0.9) == 0.95  # clipped like the others
+    assert restart_level(None, 0.94) == 0.94 and restart_level([], None) is None

@@ -51,17 +51,24 @@ def bar_case():
     return cloud, truth, query
 
 
+def bar_missing_its_end(cut: float):
+    """(cloud, true camera, query, config): the bar's photo at 64 px without the part of it
+    beyond ``x = cut``, and a three-level refinement masked from 64 px."""
+    cloud = bar_cloud()
+    truth = Camera.look_at([0.8, -3.5, 1.2], [0, 0, 0], [0, 0, 1], math.radians(40), 64, 64)
+    with torch.no_grad():
+        query = render(cloud.subset(cloud.means[:, 0] < cut), truth).image
+    config = RefineConfig(levels=(32, 64, 64), iterations=(12, 6, 6), blur_sigma=(1.0, 0.5, 0.0),
+                          jacobians=("flow", "fd", "fd"), outlier_from_level=1,
+                          repeat_unconverged=0)
+    return cloud, truth, query, config
+
+
 def test_masks_at_the_coarse_levels_keep_a_bar_missing_its_end_in_place():
     """A bar whose last fifth is missing, refined from its true pose: unmasked at 32 px,
     the missing end pulls the pose 0.4 rad round; masked there too, the pose stays (the
     tuning bar's Missing images, docs/RESULTS.md, twenty-third session)."""
-    cloud = bar_cloud()
-    truth = Camera.look_at([0.8, -3.5, 1.2], [0, 0, 0], [0, 0, 1], math.radians(40), 64, 64)
-    with torch.no_grad():
-        query = render(cloud.subset(cloud.means[:, 0] < 0.6), truth).image
-    config = RefineConfig(levels=(32, 64, 64), iterations=(12, 6, 6), blur_sigma=(1.0, 0.5, 0.0),
-                          jacobians=("flow", "fd", "fd"), outlier_from_level=1,
-                          repeat_unconverged=0)
+    cloud, truth, query, config = bar_missing_its_end(0.6)
     masked = refine(cloud, [truth], query, replace(config, coarse_outliers=True))
     plain = refine(cloud, [truth], query, config)
     assert pose_errors(masked.cam_to_world, truth.cam_to_world)[0] < 0.02

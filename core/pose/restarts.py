@@ -1,0 +1,47 @@
+"""A look again from the coarse starts, at the working size only.
+
+A thin part with a missing end looks, at 32 and 64 px, like the whole part turned a little
+towards the camera: the coarse levels pull even a start near the truth to that
+foreshortened pose (on the seed-97 bar's Missing/2, refined from the true camera, to
+0.21 rad off; 32 px costs 0.00086 at the truth, 0.00014 there). At the working size, with
+the missing piece masked, the truth fits better, and a start refined there alone keeps it.
+Refined at the working size alone, the coarse starts also undo an end-to-end flip that the
+first search settled on (docs/RESULTS.md, twenty-eighth session).
+
+:func:`restart_at_working_size` refines each coarse start through the working-size levels,
+the defect blobs masked from the first step. Which result to keep is the detector's choice
+(:func:`core.anomaly.agreement.most_agreeing`): the photometric loss alone prefers the pose
+that hides a missing piece.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from torch import Tensor
+
+from ..geometry.camera import Camera
+from ..splat.cloud import GaussianCloud
+from .config import RefineConfig
+from .lm import refine_lm
+from .long_axis import _masked_run, working_levels
+from .results import PoseResult
+
+
+def restart_at_working_size(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
+                            query: Tensor, config: RefineConfig,
+                            background: Tensor) -> list[PoseResult]:
+    """Each of ``pose``'s coarse starts (``pose.diagnostics.candidates_world_to_cam``, with
+    ``camera``'s intrinsics) refined on ``query [3, H, W]`` through the working-size levels
+    only (:func:`core.pose.long_axis.working_levels`), defect blobs masked and the Cauchy
+    residual from the first step. Each result counts its own renders. Empty where there
+    are no such levels (a query no larger than the coarse levels, the paper's Adam) or no
+    starts."""
+    levels = working_levels(config, max(camera.width, camera.height))
+    starts = pose.diagnostics.candidates_world_to_cam
+    if not levels or not starts:
+        return []
+    masked = _masked_run(replace(config, outlier_from_level=0, robust_from_level=0), levels)
+    query = query.to(cloud.device)
+    return [refine_lm(cloud, [camera.with_pose(w2c.to(camera.world_to_cam))], query, masked,
+                      background) for w2c in starts]
