@@ -13,7 +13,6 @@ photometric loss, against the found pose's loss.
 import math
 import os
 import sys
-from dataclasses import replace
 
 import torch
 
@@ -23,7 +22,7 @@ from core.evaluation.evaluate import subset
 from core.geometry.se3 import pose_errors, so3_log
 from core.io.layouts import load_test_items
 from core.pose.lm import refine_lm
-from core.pose.long_axis import _masked_run, principal_axes, turned, working_levels
+from core.pose.long_axis import principal_axes, turned, working_size_run
 
 torch.set_num_threads(int(os.environ.get("T", "2")))
 det = Detector.load(sys.argv[1])
@@ -51,8 +50,7 @@ for it in items:
     print(f"{head} FAILED: motion {angle:.3f} rad, |cos| long/mid/short {cos}, "
           f"unexplained translation {off:.3f}, loss {pose.loss:.5f}", flush=True)
     cam = det.pose_camera(pose)
-    full = _masked_run(replace(cfg, outlier_from_level=0, robust_from_level=0),
-                       working_levels(cfg, max(cam.width, cam.height)))
+    full = working_size_run(cfg, max(cam.width, cam.height))
     for name, axis in axes.items():
         start = cam.with_pose(turned(pose.world_to_cam, centre.float(), axis.float(), math.pi))
         out = [f"   half-turn about {name}: start {pose_errors(inv(start.world_to_cam), truth)[0]:.3f} rad"]

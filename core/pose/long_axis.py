@@ -101,6 +101,19 @@ def _masked_run(masked: RefineConfig, levels: list[tuple[int, int, float, str]])
                    jacobians=tuple(lv[3] for lv in levels))
 
 
+def masked_from_the_start(config: RefineConfig) -> RefineConfig:
+    """``config`` with the defect blobs masked and the Cauchy residual from its first level."""
+    return replace(config, outlier_from_level=0, robust_from_level=0)
+
+
+def working_size_run(config: RefineConfig, side: int) -> RefineConfig | None:
+    """``config`` run through its working-size levels only (:func:`working_levels`, for a
+    query of longer side ``side``), masked from the first step
+    (:func:`masked_from_the_start`); None where there are none."""
+    levels = working_levels(config, side)
+    return _masked_run(masked_from_the_start(config), levels) if levels else None
+
+
 def other_sides(cloud: GaussianCloud, camera: Camera, pose: PoseResult, query: Tensor,
                 config: RefineConfig, background: Tensor | None = None) -> PoseResult:
     """``pose`` (of ``query [3, H, W]``; ``camera``: the query's camera at that pose) or the
@@ -144,7 +157,7 @@ def turn_about_long_axis(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
     query = query.to(cloud.device)
     first = config.outlier_from_level
     before = levels_for(config, max(camera.width, camera.height))[max(first - 1, 0)]
-    masked = replace(config, outlier_from_level=0, robust_from_level=0)
+    masked = masked_from_the_start(config)
     screens = [_masked_run(masked, [(lv[0], n, lv[2], "flow")
                                     for lv, n in zip((before, levels[0]), steps) if n > 0])
                for steps in config.turn_screens]

@@ -16,15 +16,13 @@ that hides a missing piece.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 from torch import Tensor
 
 from ..geometry.camera import Camera
 from ..splat.cloud import GaussianCloud
 from .config import RefineConfig
 from .lm import refine_lm
-from .long_axis import _masked_run, working_levels
+from .long_axis import working_size_run
 from .results import PoseResult
 
 
@@ -33,15 +31,14 @@ def restart_at_working_size(cloud: GaussianCloud, camera: Camera, pose: PoseResu
                             background: Tensor) -> list[PoseResult]:
     """Each of ``pose``'s coarse starts (``pose.diagnostics.candidates_world_to_cam``, with
     ``camera``'s intrinsics) refined on ``query [3, H, W]`` through the working-size levels
-    only (:func:`core.pose.long_axis.working_levels`), defect blobs masked and the Cauchy
-    residual from the first step. Each result counts its own renders. Empty where there
-    are no such levels (a query no larger than the coarse levels, the paper's Adam) or no
-    starts."""
-    levels = working_levels(config, max(camera.width, camera.height))
+    only, defect blobs masked and the Cauchy residual from the first step
+    (:func:`core.pose.long_axis.working_size_run`). Each result counts its own renders.
+    Empty where there are no such levels (a query no larger than the coarse levels, the
+    paper's Adam) or no starts."""
+    masked = working_size_run(config, max(camera.width, camera.height))
     starts = pose.diagnostics.candidates_world_to_cam
-    if not levels or not starts:
+    if masked is None or not starts:
         return []
-    masked = _masked_run(replace(config, outlier_from_level=0, robust_from_level=0), levels)
     query = query.to(cloud.device)
     return [refine_lm(cloud, [camera.with_pose(w2c.to(camera.world_to_cam))], query, masked,
                       background) for w2c in starts]
