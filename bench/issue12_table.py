@@ -1,11 +1,12 @@
 # ruff: noqa: B023, E501, E701, E702, E741  (a one-off measurement script of a closing note)
 import glob
 import json
+import sys
 
 import numpy as np
 
 rows = []
-for p in sorted(glob.glob("/tmp/report/eval-0*.json")):
+for p in sorted(glob.glob(f"{sys.argv[1] if len(sys.argv) > 1 else '/tmp/report'}/eval-0*.json")):
     d = json.load(open(p)); a = d["after"]; b = d["before"]
     name = p.split("eval-")[1][:-5]
     rows.append((name, d))

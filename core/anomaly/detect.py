@@ -32,7 +32,13 @@ from ..pose.lm import masked_levels
 from ..pose.long_axis import other_sides, turn_about_long_axis
 from ..pose.restarts import restart_at_working_size
 from ..splat.raster import render
-from .agreement import most_agreeing, pose_agreement, restart_level, second_look_level
+from .agreement import (
+    RESTART_LOSS_RATIO,
+    most_agreeing,
+    pose_agreement,
+    restart_level,
+    second_look_level,
+)
 from .exposure import Exposure, correct, correction_fits_better, fit_exposure, part_pixels
 from .features import FeatureExtractor
 from .normal_error import NormalErrorField
@@ -84,6 +90,8 @@ class DetectConfig:
     # part with a missing end to a foreshortened pose), and keep the most agreeing result
     # of a loss near the lowest (core.anomaly.agreement.most_agreeing)
     restarts_when_doubtful: bool = True
+    # "near the lowest": a restarted pose may cost up to this many times the lowest loss
+    restart_loss_ratio: float = RESTART_LOSS_RATIO
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
     def __post_init__(self) -> None:
@@ -92,6 +100,8 @@ class DetectConfig:
                              f"one of {FEATURE_DISTANCES}")
         if self.rgb_shift < 0:
             raise ValueError(f"rgb_shift must be >= 0, got {self.rgb_shift}")
+        if not self.restart_loss_ratio >= 1:
+            raise ValueError(f"restart_loss_ratio must be >= 1, got {self.restart_loss_ratio}")
         if self.masked_finalists is not None and self.masked_finalists < 1:
             raise ValueError(f"masked_finalists must be >= 1 or None, got {self.masked_finalists}")
 
@@ -373,7 +383,8 @@ class Detector:
                 agreements = [pose_agreement(q, render(cloud, camera.with_pose(r.world_to_cam),
                                                        background).image.clamp(0, 1))
                               for r in pool]
-            k = most_agreeing([r.loss for r in pool], agreements)
+            k = most_agreeing([r.loss for r in pool], agreements,
+                              self.config.restart_loss_ratio)
             renders = sum(r.renders for r in pool) + len(pool)
             return replace(pool[k], renders=renders, hypothesis=p.hypothesis,
                            diagnostics=p.diagnostics)

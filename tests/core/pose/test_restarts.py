@@ -85,3 +85,26 @@ def test_the_detector_restarts_only_below_the_restart_level(tiny_model, monkeypa
         assert calls == (["restart"] if expected else [])
         assert ("restart" in timings) == expected
         assert pose_errors(pose.cam_to_world, view.camera.cam_to_world)[1] < 0.5
+
+
+def test_the_restart_choice_uses_the_configured_loss_ratio(tiny_model, monkeypatch):
+    seen = []
+    monkeypatch.setattr(detect_module, "restart_at_working_size",
+                        lambda cloud, camera, pose, *rest: [pose])
+    real = detect_module.most_agreeing
+    monkeypatch.setattr(detect_module, "most_agreeing",
+                        lambda losses, agreements, ratio: seen.append(ratio)
+                        or real(losses, agreements, ratio))
+    view = Detector.load(tiny_model).model.holdout_views[1]
+    det = Detector.load(tiny_model, config=DetectConfig(
+        turn_when_uncertain=False, sides_when_doubtful=False, masks_when_uncertain=False,
+        restart_loss_ratio=2.5))
+    det.uncertain_below, det.second_look_below, det.restart_below = 0.0, 0.0, 1.01
+    det.locate(det.working_image(view.image))
+    assert seen == [2.5]
+    try:
+        DetectConfig(restart_loss_ratio=0.9)
+    except ValueError as e:
+        assert "restart_loss_ratio" in str(e)
+    else:
+        raise AssertionError("a ratio below 1 would leave out even the lowest loss")
