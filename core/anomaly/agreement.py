@@ -35,8 +35,9 @@ UNCERTAIN_RANGE = (0.3, 0.95)
 RESTART_Z = 1.0
 # a restarted pose may have up to this many times the lowest photometric loss of the poses
 # compared: a right pose with its missing piece showing costs more than a wrong one that
-# hides it (the seed-97 bar's Missing/9: 0.0046 against 0.0034), an end-to-end flip 5-15
-# times more (docs/RESULTS.md, twenty-eighth session)
+# hides it (the seed-97 bar's Missing/9: 0.0046 against 0.0034; its highest, Missing/6,
+# 1.55), an end-to-end flip 3.6-15 times more; 2.0 changed no pose on that bar
+# (docs/RESULTS.md, twenty-eighth and twenty-ninth sessions)
 RESTART_LOSS_RATIO = 1.6
 
 
