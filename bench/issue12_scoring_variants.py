@@ -1,9 +1,13 @@
 # ruff: noqa: E501, E702  (a measurement script of a closing note)
 """Scoring variants of one class, each calibrated again on the held-out views and evaluated; the
 poses are cached across variants (the scoring never moves a pose). A variant is a JSON object
-of the map blur `b` and RGB shift `s` (224 grid) and the normal-error field blur `f`:
+of the comparison's size `z` (default 224), the map blur `b` and RGB shift `s` and the
+normal-error field blur `f` (all three in pixels of that grid), and the RGB error's sub-pixel
+steps `k` (default DetectConfig's):
 
     python bench/issue12_scoring_variants.py MODEL CLASS ['{"b": 8, "s": 2, "f": 7}' ...]
+    python bench/issue12_scoring_variants.py MODEL CLASS '{"z": 448, "b": 8, "s": 2, "f": 14}'
+    python bench/issue12_scoring_variants.py MODEL CLASS '{"k": 1, "b": 4, "s": 1, "f": 7}' '{"k": 3, "b": 4, "s": 1, "f": 7}' 
 """
 import hashlib
 import json
@@ -41,7 +45,9 @@ for v in variants:
     NE.BLUR_SIGMA = float(v["f"])
     model = ProductModel.load(model_dir)
     model.metadata.pop("calibration", None)
-    det = Detector(model, config=DetectConfig(blur_sigma=float(v["b"]), rgb_shift=int(v["s"])))
+    det = Detector(model, config=DetectConfig(score_size=int(v.get("z", 224)),
+                                             blur_sigma=float(v["b"]), rgb_shift=int(v["s"]),
+                                             rgb_subpixel=int(v.get("k", DetectConfig.rgb_subpixel))))
     views = det.model.holdout_views or det.model.train_views
     cal = calibrate(det, views)
     items = load_test_items(data, det.working_size)

@@ -61,6 +61,10 @@ class DetectConfig:
     # shift_tolerant_error; 1 of 224 is about half a pixel of a 128 px view); recorded by a
     # calibration like the feature distance (calibrations from before it: 0)
     rgb_shift: int = 1
+    # ... in steps of 1 / rgb_subpixel of a score pixel (core.anomaly.score.rgb_error: an edge
+    # drawn a fraction of a pixel off matches); recorded by a calibration like the shift
+    # (calibrations from before it: 1)
+    rgb_subpixel: int = 3
     min_side: int = 16  # smaller query images are rejected
     # an exposure drift (core.anomaly.exposure.Exposure.drift) above this, where the correction
     # also lowers the photometric loss at the pose found: the pose is refined again on the
@@ -100,6 +104,8 @@ class DetectConfig:
                              f"one of {FEATURE_DISTANCES}")
         if self.rgb_shift < 0:
             raise ValueError(f"rgb_shift must be >= 0, got {self.rgb_shift}")
+        if self.rgb_subpixel < 1:
+            raise ValueError(f"rgb_subpixel must be >= 1, got {self.rgb_subpixel}")
         if not self.restart_loss_ratio >= 1:
             raise ValueError(f"restart_loss_ratio must be >= 1, got {self.restart_loss_ratio}")
         if self.masked_finalists is not None and self.masked_finalists < 1:
@@ -207,6 +213,7 @@ class Detector:
         self.feature_distance = (cal.get("feature_distance", "l2") if cal
                                  else self.config.feature_distance)
         self.rgb_shift = int(cal.get("rgb_shift", 0) if cal else self.config.rgb_shift)
+        self.rgb_subpixel = int(cal.get("rgb_subpixel", 1) if cal else self.config.rgb_subpixel)
         thr = cal.get("image_threshold") or 1.0
         self.score_spread = float(cal.get("score_spread") or 0.1 * abs(thr))
         # below this pose agreement the answer is "uncertain" (None: never)
@@ -460,7 +467,8 @@ class Detector:
                     else ((1 - query).amax(0) > 0.02).float())
             query = correct(query, exposure, part)
         terms = error_terms(query, rendered, self.extractor, size=self.config.score_size,
-                            feature_distance=self.feature_distance, rgb_shift=self.rgb_shift)
+                            feature_distance=self.feature_distance, rgb_shift=self.rgb_shift,
+                            rgb_subpixel=self.rgb_subpixel)
         return Comparison(terms, rendered, alpha, query, exposure)
 
     def pose_camera(self, pose: PoseResult) -> Camera:
@@ -525,7 +533,8 @@ class Detector:
         amap = self.combine(error_terms(query, nearest, self.extractor,
                                         size=self.config.score_size,
                                         feature_distance=self.feature_distance,
-                                        rgb_shift=self.rgb_shift))
+                                        rgb_shift=self.rgb_shift,
+                                        rgb_subpixel=self.rgb_subpixel))
         return float(amap.max()), resize_map(amap, (h, w)).cpu()
 
     def detect_bytes(self, data: bytes) -> DetectionResult:

@@ -21,6 +21,14 @@ view it never saw, a model draws some of the part's edges half a pixel off; alon
 edge that line of full-contrast error was the largest value of many good parts' maps. A
 stain, a hole or extra material keeps its error at its core. The detector uses 1 px of the
 224 grid (about half a pixel of a 128 px view; docs/RESULTS.md, 2026-12-20 eleventh session).
+
+``rgb_subpixel`` matches in finer steps (:func:`rgb_error`): both images are resized to
+``rgb_subpixel`` times the grid, matched within ``rgb_shift * rgb_subpixel`` pixels there,
+and the error is averaged back onto the grid. A model's edge drawn a third of a pixel off
+blends into pixel values that no whole-pixel shift of the render matches, so a good part's
+long edges kept a line of error; with thirds of a pixel they match. The detector uses 3
+(chosen on four tuning classes: image AUROC 0.972 -> 0.984, F1 at the calibrated threshold
+0.893 -> 0.913, false alarms 5 % both; docs/RESULTS.md, 2026-12-24 thirtieth session).
 """
 
 from __future__ import annotations
@@ -85,14 +93,30 @@ def shift_tolerant_error(query: Tensor, render: Tensor, radius: int) -> Tensor:
     return best
 
 
+def rgb_error(query: Tensor, render: Tensor, size: int, shift: int = 0,
+              subpixel: int = 1) -> Tensor:
+    """The RGB term of the map: ``[B, 1, size, size]`` for ``[B, 3, H, W]`` inputs (any
+    ``H, W``, resized), the squared error summed over channels, matched within ``shift``
+    pixels of the ``size`` grid in steps of ``1 / subpixel`` pixel: both images are resized
+    to ``size * subpixel``, compared there by :func:`shift_tolerant_error` with radius
+    ``shift * subpixel``, and the error is averaged over each ``subpixel x subpixel`` cell.
+    ``subpixel`` 1: the error on the grid itself."""
+    if subpixel < 1:
+        raise ValueError(f"the RGB error's sub-pixel steps must be >= 1, got {subpixel}")
+    fine = (size * subpixel,) * 2
+    err = shift_tolerant_error(_resize(query, fine), _resize(render, fine), shift * subpixel)
+    return F.avg_pool2d(err, subpixel) if subpixel > 1 else err
+
+
 def error_terms(query: Tensor, render: Tensor, extractor: FeatureExtractor, *,
-                size: int = 224, feature_distance: str = "l2", rgb_shift: int = 0) -> Tensor:
+                size: int = 224, feature_distance: str = "l2", rgb_shift: int = 0,
+                rgb_subpixel: int = 1) -> Tensor:
     """The terms of the map before weighting and blur: ``[B, 1 + L, size, size]`` with the
     squared RGB error summed over channels first, then one squared feature error per
     pyramid layer (summed over channels, bilinearly upsampled to ``size``); with
     ``feature_distance="cosine"`` the features are unit vectors over the channels first.
-    ``rgb_shift``: the RGB error is shift-tolerant by this many pixels of the ``size``
-    grid (:func:`shift_tolerant_error`).
+    ``rgb_shift`` and ``rgb_subpixel``: the RGB error is shift-tolerant by this many pixels
+    of the ``size`` grid, in steps of ``1 / rgb_subpixel`` pixel (:func:`rgb_error`).
 
     ``query`` and ``render``: ``[3, H, W]`` or ``[B, 3, H, W]`` in [0, 1] (render clamped)."""
     if feature_distance not in FEATURE_DISTANCES:
@@ -107,9 +131,10 @@ def error_terms(query: Tensor, render: Tensor, extractor: FeatureExtractor, *,
     dev = extractor.device
     hw = (size, size)
     with torch.no_grad():
-        q = _resize(q.to(dev, torch.float32), hw)
-        r = _resize(r.to(dev, torch.float32).clamp(0.0, 1.0), hw)
-        terms = [shift_tolerant_error(q, r, rgb_shift)]
+        q = q.to(dev, torch.float32)
+        r = r.to(dev, torch.float32).clamp(0.0, 1.0)
+        terms = [rgb_error(q, r, size, rgb_shift, rgb_subpixel)]
+        q, r = _resize(q, hw), _resize(r, hw)
         for f in extractor.pyramid(torch.cat([q, r])):  # one pass for both
             if feature_distance == "cosine":
                 f = F.normalize(f, dim=1, eps=1e-6)

@@ -32,14 +32,19 @@ def test_a_calibration_keeps_its_rgb_shift(tiny_model):
     from core.anomaly.detect import DetectConfig
 
     model = ProductModel.load(tiny_model)
-    assert model.metadata["calibration"]["rgb_shift"] == DetectConfig().rgb_shift == 1
-    assert Detector(model, config=DetectConfig(rgb_shift=3)).rgb_shift == 1  # calibrated so
-    old = dict(model.metadata["calibration"])
-    del old["rgb_shift"]  # calibrated before the option existed: the plain RGB error
+    cal = model.metadata["calibration"]
+    assert cal["rgb_shift"] == DetectConfig().rgb_shift == 1
+    assert cal["rgb_subpixel"] == DetectConfig().rgb_subpixel == 3
+    det = Detector(model, config=DetectConfig(rgb_shift=3, rgb_subpixel=1))
+    assert (det.rgb_shift, det.rgb_subpixel) == (1, 3)  # calibrated so
+    old = dict(cal)
+    del old["rgb_shift"], old["rgb_subpixel"]  # calibrated before the options existed
     model.metadata["calibration"] = old
-    assert Detector(model).rgb_shift == 0
+    assert (Detector(model).rgb_shift, Detector(model).rgb_subpixel) == (0, 1)
     with pytest.raises(ValueError, match="rgb_shift"):
         DetectConfig(rgb_shift=-1)
+    with pytest.raises(ValueError, match="rgb_subpixel"):
+        DetectConfig(rgb_subpixel=0)
     with pytest.raises(ValueError, match="masked_finalists"):
         DetectConfig(masked_finalists=0)
 

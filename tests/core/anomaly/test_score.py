@@ -5,7 +5,8 @@ import torch.nn.functional as F
 from scipy import ndimage
 
 from core.anomaly.features import FeatureExtractor
-from core.anomaly.score import anomaly_map, gaussian_blur, image_score, resize_map, shift_tolerant_error
+from core.anomaly.score import (anomaly_map, gaussian_blur, image_score, resize_map, rgb_error,
+                                shift_tolerant_error)
 
 
 @pytest.fixture(scope="module")
@@ -148,3 +149,27 @@ def test_a_one_pixel_edge_shift_is_tolerated_and_a_stain_is_not():
     assert float(tolerant[..., 16, 14]) > 0.3
     with pytest.raises(ValueError, match="radius"):
         shift_tolerant_error(part, part, -1)
+
+
+def _box(offset: float, side: int = 32, supersample: int = 12) -> torch.Tensor:
+    """A dark box on white ``[1, 3, side, side]``, its left edge ``offset`` px to the
+    right, each pixel the area average of its ``supersample``^2 sub-pixels (as a camera)."""
+    n = side * supersample
+    fine = torch.ones(1, 3, n, n)
+    x0 = round((8 + offset) * supersample)
+    fine[..., 8 * supersample:24 * supersample, x0:20 * supersample] = 0.2
+    return torch.nn.functional.avg_pool2d(fine, supersample)
+
+
+def test_sub_pixel_steps_match_an_edge_drawn_a_third_of_a_pixel_off_and_keep_a_stain():
+    query, render = _box(1.0 / 3.0), _box(0.0)  # the photo's edge pixel a blend
+    whole = rgb_error(query, render, 32, shift=1, subpixel=1)
+    thirds = rgb_error(query, render, 32, shift=1, subpixel=3)
+    assert float(whole.max()) > 0.15  # no whole-pixel shift matches the blended edge pixel
+    assert float(thirds.max()) < 0.2 * float(whole.max())
+    stained = query.clone()
+    stained[..., 14:19, 12:17] = torch.tensor([0.6, 0.5, 0.1]).view(1, 3, 1, 1)
+    assert float(rgb_error(stained, render, 32, shift=1, subpixel=3)[..., 16, 14]) > 0.2
+    assert torch.equal(rgb_error(query, render, 32, 1, 1), shift_tolerant_error(query, render, 1))
+    with pytest.raises(ValueError, match="sub-pixel"):
+        rgb_error(query, render, 32, 1, 0)
