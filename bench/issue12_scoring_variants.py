@@ -7,7 +7,7 @@ steps `k` (default DetectConfig's):
 
     python bench/issue12_scoring_variants.py MODEL CLASS ['{"b": 8, "s": 2, "f": 7}' ...]
     python bench/issue12_scoring_variants.py MODEL CLASS '{"z": 448, "b": 8, "s": 2, "f": 14}'
-    python bench/issue12_scoring_variants.py MODEL CLASS '{"k": 1, "b": 4, "s": 1, "f": 7}' '{"k": 3, "b": 4, "s": 1, "f": 7}' 
+    python bench/issue12_scoring_variants.py MODEL CLASS '{"k": 1, "b": 4, "s": 1, "f": 7}' '{"k": 3, "b": 4, "s": 1, "f": 7}'
 """
 import hashlib
 import json

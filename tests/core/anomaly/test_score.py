@@ -5,8 +5,14 @@ import torch.nn.functional as F
 from scipy import ndimage
 
 from core.anomaly.features import FeatureExtractor
-from core.anomaly.score import (anomaly_map, gaussian_blur, image_score, resize_map, rgb_error,
-                                shift_tolerant_error)
+from core.anomaly.score import (
+    anomaly_map,
+    gaussian_blur,
+    image_score,
+    resize_map,
+    rgb_error,
+    shift_tolerant_error,
+)
 
 
 @pytest.fixture(scope="module")
