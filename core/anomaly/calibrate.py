@@ -23,7 +23,8 @@ From them:
   (with shifted copies) and pseudo-defects with at most 5% false alarms on the normals
   (:func:`f1_threshold`) and at least the score that 5% of *new* normals exceed by the
   normals' log-normal tail (:func:`normal_tail_bound`: about 11 held-out views cannot hold
-  5% empirically, a new normal exceeds the largest of them 1 time in 12), and the highest
+  5% empirically, a new normal exceeds the largest of them 1 time in 12; a view and its
+  shifted copies count as one draw, :func:`_independent_normals`), and the highest
   pixel-level F1 against the pseudo-defect masks;
   ``"robust"``: image threshold = median + ``z`` x 1.4826 x MAD of the held-out scores,
   pixel threshold = (1 + margin) x the ``pixel_quantile`` quantile of their map values.
@@ -86,34 +87,42 @@ def false_alarm_budget(n_normals: int) -> float:
     return max(MAX_FALSE_ALARM, 1.0 / max(n_normals, 1))
 
 
-def _log_normal_fit(scores: list[float]) -> tuple[float, float, int] | None:
-    """(mean, standard deviation, count) of the logs of ``scores``; ``None`` under
-    :data:`MIN_TAIL_NORMALS` scores or without spread."""
+def _log_normal_fit(scores: list[float], independent: int | None = None
+                    ) -> tuple[float, float, int] | None:
+    """(mean, standard deviation, count) of the logs of ``scores``, the count being
+    ``independent`` (how many of them are independent draws; default all) and at most
+    ``len(scores)``; ``None`` under :data:`MIN_TAIL_NORMALS` of them or without spread."""
     x = np.log(np.maximum(np.asarray(scores, dtype=np.float64), 1e-12))
-    if len(x) < MIN_TAIL_NORMALS or not np.std(x) > 0:
+    n = len(x) if independent is None else min(int(independent), len(x))
+    if n < MIN_TAIL_NORMALS or not np.std(x) > 0:
         return None
-    return float(x.mean()), float(x.std(ddof=1)), len(x)
+    return float(x.mean()), float(x.std(ddof=1)), n
 
 
-def normal_tail_bound(scores: list[float], alpha: float) -> float:
+def normal_tail_bound(scores: list[float], alpha: float, independent: int | None = None
+                      ) -> float:
     """The score that a new defect-free image exceeds with probability ``alpha`` if the
     normals' ``scores`` are log-normal: the upper ``1 - alpha`` prediction bound
     ``exp(m + t_{n-1}(1 - alpha) * s * sqrt(1 + 1/n))`` of their logs (mean ``m``, standard
-    deviation ``s``, ``n`` scores). The largest of ``n`` normals is exceeded by about
-    ``1 / (n + 1)`` of new ones (8 % with 11 held-out views), so an empirical budget on so few
-    cannot hold 5 %; the bound extrapolates the tail. ``-inf`` (no bound) when the fit is
-    undefined (:func:`_log_normal_fit`)."""
-    fit = _log_normal_fit(scores)
+    deviation ``s`` of all of them; ``n`` the ``independent`` ones among them, default all).
+    The largest of ``n`` normals is exceeded by about ``1 / (n + 1)`` of new ones (8 % with 11
+    held-out views), so an empirical budget on so few cannot hold 5 %; the bound
+    extrapolates the tail. A view and its shifted copy score nearly alike: counted as two
+    draws, 11 views and their copies give a bound that 6.5 % of new normals exceed instead of
+    5 % (simulated, docs/RESULTS.md). ``-inf`` (no bound) when the fit is undefined
+    (:func:`_log_normal_fit`)."""
+    fit = _log_normal_fit(scores, independent)
     if fit is None:
         return float("-inf")
     m, s, n = fit
     return float(np.exp(m + student_t.ppf(1.0 - alpha, n - 1) * s * np.sqrt(1.0 + 1.0 / n)))
 
 
-def predicted_false_alarm(scores: list[float], threshold: float) -> float | None:
+def predicted_false_alarm(scores: list[float], threshold: float,
+                          independent: int | None = None) -> float | None:
     """The share of new defect-free images above ``threshold`` under the same log-normal
     predictive distribution as :func:`normal_tail_bound` (``None`` when undefined)."""
-    fit = _log_normal_fit(scores)
+    fit = _log_normal_fit(scores, independent)
     if fit is None or not threshold > 0:
         return None
     m, s, n = fit
@@ -270,6 +279,7 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
             progress(f"calibration: pseudo-defect {len(defects)} ({kind})")
     cal["z"] = z
     cal["predicted_false_alarm_target"] = PREDICTED_FALSE_ALARM
+    cal["tail_count"] = "views"  # a view and its shifted copies: one draw of the tail
     if statistic == "robust" or not defects:
         cal["operating_point"] = "robust"
         # the pixel threshold from the normals under their own robust threshold
@@ -312,6 +322,26 @@ def _normal_scores(cal: dict) -> list[float]:
     return scores + [float(s) for s in cal.get("line_scores") or []]
 
 
+def _independent_normals(cal: dict) -> int:
+    """How many of :func:`_normal_scores` are independent draws for the log-normal tail:
+    with ``tail_count == "views"`` (recorded by calibrations since it), the held-out views
+    with at least one image whose pose was found (a view's shifted copies are nearly the
+    same image) and the good line photos; otherwise (older calibrations) every score."""
+    scores = _normal_scores(cal)
+    n_line = len(cal.get("line_scores") or [])
+    held, views = list(cal.get("scores") or []), int(cal.get("views") or 0)
+    if cal.get("tail_count") != "views" or not views or len(held) % views:
+        return len(scores)
+    per_view = len(held) // views  # a view, then its shifted copies view by view
+    view_of = list(range(views)) + [(i - views) // (per_view - 1)
+                                    for i in range(views, len(held))]
+    lo, agree = cal.get("uncertain_below"), cal.get("pose_agreement_normal")
+    if lo is not None and agree is not None and len(agree) == len(held) \
+            and any(a >= lo for a in agree):
+        view_of = [v for v, a in zip(view_of, agree) if a >= lo]
+    return len(set(view_of)) + n_line
+
+
 def image_operating_point(cal: dict) -> dict:
     """``cal`` with its image threshold, false-alarm rate, expected recall, score spread and
     statistic derived (again) from the scores it stores: the normals' (``scores``, those with
@@ -319,7 +349,7 @@ def image_operating_point(cal: dict) -> dict:
     and the pseudo-defects' (``pseudo_defects``). The pixel threshold is left as it is."""
     cal = dict(cal)
     z = float(cal.get("z", 6.0))
-    normals = _normal_scores(cal)
+    normals, independent = _normal_scores(cal), _independent_normals(cal)
     lo = cal.get("uncertain_below")
     defects = cal.get("pseudo_defects") or []
     n_line = len(cal.get("line_scores") or [])
@@ -337,12 +367,13 @@ def image_operating_point(cal: dict) -> dict:
         confident = [d for d in defects if lo is None or d["agreement"] >= lo] or defects
         budget = false_alarm_budget(len(normals))
         alpha = cal.get("predicted_false_alarm_target")
-        floor = normal_tail_bound(normals, alpha) if alpha else float("-inf")
+        floor = normal_tail_bound(normals, alpha, independent) if alpha else float("-inf")
         f1_thr = f1_threshold(normals, [d["score"] for d in confident], budget, floor)
         cap = robust_threshold(normals, z)
         t = min(f1_thr, cap)
         tail = (f", at least the score that {alpha:.1%} of new normals exceed by the "
-                f"normals' log-normal tail ({floor:.4g})" if np.isfinite(floor) else "")
+                f"normals' log-normal tail ({floor:.4g}, {independent} independent normals)"
+                if np.isfinite(floor) else "")
         cal.update(image_threshold=t, f1_threshold=f1_thr, robust_threshold=cap,
                    tail_bound=floor if np.isfinite(floor) else None, statistic=(
             "pseudo: image and pixel thresholds of the highest F1 between held-out normals "
@@ -351,7 +382,7 @@ def image_operating_point(cal: dict) -> dict:
             f"normals{tail}, at most their median + {z:g} robust sigmas; images whose pose "
             f"agreement is below {lo if lo is not None else 0:.2f} are uncertain and left out"))
     cal["false_alarm_rate"] = float(np.mean(np.asarray(normals) > t))
-    cal["predicted_false_alarm_rate"] = predicted_false_alarm(normals, t)
+    cal["predicted_false_alarm_rate"] = predicted_false_alarm(normals, t, independent)
     if defects:
         cal["expected_recall"] = expected_recall(defects, t)
     med = float(np.median(normals))

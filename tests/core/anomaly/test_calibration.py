@@ -72,6 +72,40 @@ def test_the_tail_bound_holds_its_false_alarm_rate_where_the_largest_normal_does
     assert normal_tail_bound([1.0, 2.0], 0.05) == float("-inf")  # too few to fit a tail
 
 
+def test_a_view_and_its_shifted_copy_are_one_draw_of_the_tail():
+    """Eleven views scored twice (a copy shifted by a few pixels scores nearly alike), 8000
+    times: counted as 22 draws, the bound at 5% is exceeded by about 6.5% of new normals;
+    counted as the 11 views they are, by about 5%."""
+    rng = np.random.default_rng(0)
+    as_views, as_images = [], []
+    for _ in range(8000):
+        views = rng.normal(0.0, 0.5, 11)
+        normals = np.exp(np.concatenate([views, views + rng.normal(0.0, 0.02, 11)])).tolist()
+        new = float(np.exp(rng.normal(0.0, 0.5)))
+        as_views.append(new > normal_tail_bound(normals, 0.05, independent=11))
+        as_images.append(new > normal_tail_bound(normals, 0.05))
+    assert 0.043 < np.mean(as_views) < 0.057
+    assert np.mean(as_images) > 0.059
+    assert normal_tail_bound(normals, 0.05, independent=99) == normal_tail_bound(normals, 0.05)
+    assert normal_tail_bound(normals, 0.05, independent=4) == float("-inf")  # too few
+
+
+def test_the_tail_counts_the_views_whose_pose_was_found_and_the_line_photos():
+    from core.anomaly.calibrate import _independent_normals
+
+    # three views, then their shifted copies in view order; view 1's both images lost
+    cal = {"views": 3, "scores": [1.0, 2.0, 3.0, 1.1, 2.1, 3.1], "uncertain_below": 0.5,
+           "pose_agreement_normal": [0.9, 0.1, 0.9, 0.9, 0.2, 0.8], "tail_count": "views"}
+    assert _independent_normals(cal) == 2
+    assert _independent_normals({**cal, "pose_agreement_normal": [0.9, 0.1, 0.1, 0.1, 0.9,
+                                                                  0.9]}) == 3
+    assert _independent_normals({**cal, "line_scores": [1.0, 1.5]}) == 4
+    assert _independent_normals({k: v for k, v in cal.items() if k != "tail_count"}) == 4
+    # two shifted copies per view
+    assert _independent_normals({**cal, "scores": [1.0] * 9,
+                                 "pose_agreement_normal": [0.9] * 9}) == 3
+
+
 def test_a_calibration_without_a_tail_target_keeps_its_threshold(tiny_model):
     """Calibrations from before the tail bound derive the same threshold as before; with a
     target, the threshold is at least the bound (or the robust cap)."""
@@ -246,7 +280,9 @@ def test_good_line_photos_join_the_normals_of_the_image_threshold(tiny_model, ti
     normals = [s for s, a in zip(cal["scores"], cal["pose_agreement_normal"]) if a >= lo]
     normals += cal["line_scores"]
     defects = [d["score"] for d in cal["pseudo_defects"] if d["agreement"] >= lo]
-    floor = normal_tail_bound(normals, cal["predicted_false_alarm_target"])
+    views = {i % cal["views"] for i, a in enumerate(cal["pose_agreement_normal"]) if a >= lo}
+    floor = normal_tail_bound(normals, cal["predicted_false_alarm_target"],
+                              independent=len(views) + len(cal["line_scores"]))
     assert cal["image_threshold"] == pytest.approx(min(
         f1_threshold(normals, defects, false_alarm_budget(len(normals)), floor),
         robust_threshold(normals)))
