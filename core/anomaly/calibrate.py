@@ -311,35 +311,37 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     return cal
 
 
+def _found_normals(cal: dict) -> list[bool]:
+    """For each calibration normal (``scores``): whether it counts for the image threshold,
+    that is its pose was found (agreement at or above ``uncertain_below``); all of them when
+    none was or the agreements are not stored."""
+    lo, agree = cal.get("uncertain_below"), cal.get("pose_agreement_normal")
+    n = len(cal.get("scores") or [])
+    if lo is None or agree is None or len(agree) != n or not any(a >= lo for a in agree):
+        return [True] * n
+    return [a >= lo for a in agree]
+
+
 def _normal_scores(cal: dict) -> list[float]:
-    """The scores of the calibration normals whose pose was found (all of them when none
-    was), then the good line photos': the normals of the image threshold."""
-    lo = cal.get("uncertain_below")
-    scores, agree = list(cal.get("scores") or []), cal.get("pose_agreement_normal")
-    if lo is not None and agree is not None and len(agree) == len(scores):
-        found = [s for s, a in zip(scores, agree) if a >= lo]
-        scores = found or scores
+    """The scores of the calibration normals whose pose was found (:func:`_found_normals`),
+    then the good line photos': the normals of the image threshold."""
+    scores = [s for s, ok in zip(cal.get("scores") or [], _found_normals(cal)) if ok]
     return scores + [float(s) for s in cal.get("line_scores") or []]
 
 
 def _independent_normals(cal: dict) -> int:
     """How many of :func:`_normal_scores` are independent draws for the log-normal tail:
     with ``tail_count == "views"`` (recorded by calibrations since it), the held-out views
-    with at least one image whose pose was found (a view's shifted copies are nearly the
-    same image) and the good line photos; otherwise (older calibrations) every score."""
-    scores = _normal_scores(cal)
-    n_line = len(cal.get("line_scores") or [])
+    with at least one image that counts (a view's shifted copies are nearly the same image)
+    and the good line photos; otherwise (older calibrations) every score."""
     held, views = list(cal.get("scores") or []), int(cal.get("views") or 0)
     if cal.get("tail_count") != "views" or not views or len(held) % views:
-        return len(scores)
+        return len(_normal_scores(cal))
     per_view = len(held) // views  # a view, then its shifted copies view by view
     view_of = list(range(views)) + [(i - views) // (per_view - 1)
                                     for i in range(views, len(held))]
-    lo, agree = cal.get("uncertain_below"), cal.get("pose_agreement_normal")
-    if lo is not None and agree is not None and len(agree) == len(held) \
-            and any(a >= lo for a in agree):
-        view_of = [v for v, a in zip(view_of, agree) if a >= lo]
-    return len(set(view_of)) + n_line
+    counted = {v for v, ok in zip(view_of, _found_normals(cal)) if ok}
+    return len(counted) + len(cal.get("line_scores") or [])
 
 
 def image_operating_point(cal: dict) -> dict:
