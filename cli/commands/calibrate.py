@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from core.anomaly import Detector, calibrate
-from core.anomaly.calibrate import add_good_photos, recall_summary
+from core.anomaly.calibrate import add_good_photos, line_photo_advice, recall_summary
 from core.anomaly.detect import NORMAL_ERROR
 from core.evaluation.report import calibration_report
 from core.io import ProductModel
@@ -93,4 +93,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(cal.get('line_scores') or [])} good line photos in the image threshold "
               f"(of {cal.get('line_photos', 0)} sent; a photo whose pose was not found "
               f"is left out)", file=sys.stderr)
+    advice = line_photo_advice(cal)
+    if advice:
+        print(advice, file=sys.stderr)
     return 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from core.anomaly.calibrate import recall_summary
+from core.anomaly.calibrate import line_photo_advice, recall_summary
 from core.io import load_train_views, read_image
 from core.io.jsonio import json_text
 from core.io.layouts import capture_similarity, seed_points
@@ -90,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
                 print(f"expected false alarms on good parts: "
                       f"{100 * cal['predicted_false_alarm_rate']:.1f}% (by the held-out "
                       f"views' score tail)")
+            advice = line_photo_advice(cal)
+            if advice:
+                print(advice)
         print(f"wrote {args.out}: {t['gaussians']} Gaussians, held-out PSNR "
               f"{t['holdout_psnr']:.2f} dB, SSIM {t['holdout_ssim']:.4f}, {t['seconds']:.0f} s")
     return 0

@@ -394,6 +394,25 @@ def image_operating_point(cal: dict) -> dict:
 
 
 MAX_LINE_SCORES = 1000  # good line photos kept for the image threshold (the newest)
+# good line photos to add before the false-alarm rate can be trusted: a good part's score
+# grows towards the part's side, and the few held-out side views do not bound that tail
+# (7-11 % false alarms measured with the held-out views alone, 5 % and 2 % with 20 photos,
+# on parts never tuned on; docs/RESULTS.md, thirty-second session)
+RECOMMENDED_LINE_PHOTOS = 20
+
+
+def line_photo_advice(cal: dict) -> str | None:
+    """For people: what to do while a calibration has fewer than
+    :data:`RECOMMENDED_LINE_PHOTOS` good line photos among its normals (``None`` once it
+    has them, or without an image threshold)."""
+    have = len(cal.get("line_scores") or [])
+    if not cal.get("image_threshold") or have >= RECOMMENDED_LINE_PHOTOS:
+        return None
+    return (f"{have} good photos from the line are among the normals of the image threshold; "
+            f"the held-out views alone under-count good parts seen from the side (7-11 % "
+            f"false alarms were measured on parts never tuned on): add at least "
+            f"{RECOMMENDED_LINE_PHOTOS - have} more (`splatpose calibrate MODEL --add-good DIR` "
+            f"or POST /models/{{id}}/good-photos)")
 
 
 def require_calibration(cal: dict) -> None:

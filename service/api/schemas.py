@@ -122,7 +122,13 @@ class Thresholds(BaseModel):
     predicted_false_alarm_rate: Optional[float] = Field(
         None, description="share of new good parts expected above the calibrated image "
                           "threshold, by the log-normal tail of the calibration normals' "
-                          "scores (the threshold keeps it at most 5 %)")
+                          "scores (the threshold aims at 5 %; where the cap at median + 6 "
+                          "robust sigmas sets it lower, this is higher). With the held-out "
+                          "views alone it under-counts parts seen from the side: add good "
+                          "photos from the line, at least `good_photos_recommended`")
+    good_photos_recommended: Optional[int] = Field(
+        None, description="good photos from the line among the normals before the "
+                          "false-alarm rate can be trusted")
 
 
 class GoodPhoto(BaseModel):

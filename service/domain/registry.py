@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
+from core.anomaly.calibrate import RECOMMENDED_LINE_PHOTOS
 from core.io.jsonio import json_number, write_json_atomic
 
 from .errors import BadInput, Conflict, NotFound, UnusableModel
@@ -565,6 +566,7 @@ class ModelRegistry:
                 "overridden": bool(o), "uncertain_below": json_number(cal.get("uncertain_below")),
                 "statistic": cal.get("statistic"), "expected_recall": cal.get("expected_recall"),
                 "good_photos": len(cal.get("line_scores") or []),
+                "good_photos_recommended": RECOMMENDED_LINE_PHOTOS,
                 "calibration_false_alarm_rate": json_number(cal.get("false_alarm_rate")),
                 "predicted_false_alarm_rate": json_number(cal.get("predicted_false_alarm_rate"))}
 

@@ -162,7 +162,9 @@ def test_calibrate_add_good_keeps_the_calibration_and_adds_the_photos(tiny_model
     assert cal["line_photos"] == len(list(good.glob("*.png")))
     assert cal["image_threshold"] == pytest.approx(
         with_good_scores(before, cal["line_scores"])["image_threshold"])
-    assert "good line photos in the image threshold" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "good line photos in the image threshold" in err
+    assert len(cal["line_scores"]) < 20 and "add at least" in err  # the advice, until 20
     with pytest.raises(SystemExit):  # one or the other
         main(["calibrate", str(model), "--add-good", str(good), "--good", str(good)])
 

@@ -492,7 +492,7 @@ def test_good_photos_join_the_image_threshold_persist_and_are_forgotten(tmp_path
     of the image threshold, the new threshold is what detection uses and survives a restart;
     a photo of something else is not added; DELETE goes back to the held-out views. (The
     shared tiny model of the core tests: the service's 30-iteration model finds no pose.)"""
-    from core.anomaly.calibrate import with_good_scores
+    from core.anomaly.calibrate import RECOMMENDED_LINE_PHOTOS, with_good_scores
 
     root = tmp_path / "svc"
     mid = "tiny"
@@ -513,6 +513,7 @@ def test_good_photos_join_the_image_threshold_persist_and_are_forgotten(tmp_path
         assert out["added"] and out["reason"] is None, out
         th = out["thresholds"]
         assert th["good_photos"] == 1
+        assert th["good_photos_recommended"] == RECOMMENDED_LINE_PHOTOS
         expected = with_good_scores(cal, [out["score"]])["image_threshold"]
         assert th["calibrated_image_threshold"] == pytest.approx(expected)
         assert th["image_threshold"] == pytest.approx(expected)  # sensitivity 0.5

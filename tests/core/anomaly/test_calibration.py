@@ -14,8 +14,10 @@ from core.anomaly.agreement import (
     uncertain_level,
 )
 from core.anomaly.calibrate import (
+    RECOMMENDED_LINE_PHOTOS,
     expected_recall,
     f1_threshold,
+    line_photo_advice,
     normal_tail_bound,
     predicted_false_alarm,
     shifted,
@@ -120,6 +122,13 @@ def test_a_calibration_without_a_tail_target_keeps_its_threshold(tiny_model):
     assert strict["f1_threshold"] >= strict["tail_bound"]
     assert strict["image_threshold"] == min(strict["robust_threshold"], strict["f1_threshold"])
     assert strict["predicted_false_alarm_rate"] <= old["predicted_false_alarm_rate"]
+
+
+def test_the_advice_to_add_line_photos_counts_down_and_stops():
+    cal = {"image_threshold": 3.0, "line_scores": [1.0] * 5}
+    assert f"add at least {RECOMMENDED_LINE_PHOTOS - 5} more" in line_photo_advice(cal)
+    assert line_photo_advice({**cal, "line_scores": [1.0] * RECOMMENDED_LINE_PHOTOS}) is None
+    assert line_photo_advice({}) is None  # uncalibrated: nothing to say about false alarms
 
 
 def test_shifted_fills_with_white():
