@@ -23,10 +23,9 @@ if "--elevation" in args:
     side, args = float(args[i + 1]), args[:i] + args[i + 2:]
 
 
-def direction(w2c):
-    """Unit direction from the origin to the centre of a world-to-camera ``[4, 4]``."""
-    w2c = w2c.double()
-    c = -w2c[:3, :3].T @ w2c[:3, 3]
+def direction(camera):
+    """Unit direction ``[3]`` from the origin to ``camera``'s centre."""
+    c = camera.center.double()
     return c / c.norm()
 
 
@@ -35,7 +34,7 @@ print("|---|---|---|---|---|")
 for d in args:
     data = torch.load(f"{d}/terms.pt", weights_only=False)
     model = ProductModel.load(f"{d}/model")
-    train = torch.stack([direction(v.camera.world_to_cam) for v in model.train_views])
+    train = torch.stack([direction(v.camera) for v in model.train_views])
 
     def nearest(u, train=train):
         return float(torch.rad2deg(torch.arccos((train @ u).clamp(-1, 1))).min())
@@ -43,10 +42,10 @@ for d in args:
     rows = []
     for e in data["test"] + data["line"]:
         if not e.get("label") and e["verdict"] != "uncertain":
-            u = direction(e["world_to_cam"])
+            u = direction(model.train_views[0].camera.with_pose(e["world_to_cam"]))
             rows.append((e["score"], float(torch.rad2deg(torch.asin(u[2]))), nearest(u)))
     score, elevation, angle = map(np.array, zip(*rows))
-    held = np.median([nearest(direction(v.camera.world_to_cam)) for v in model.holdout_views])
+    held = np.median([nearest(direction(v.camera)) for v in model.holdout_views])
     top = np.argsort(-score)[:4]
     print(f"| {d} | {spearmanr(score, np.abs(elevation - side))[0]:+.2f} | {spearmanr(score, angle)[0]:+.2f} | "
           f"{np.median(angle):.1f} / {held:.1f} | " + "; ".join(f"{score[i]:.2f}, {elevation[i]:+.0f}, {angle[i]:.1f}" for i in top) + " |")

@@ -74,9 +74,8 @@ det.model.save_extra(mdir, NORMAL_ERROR)
 det.model.save_metadata(mdir)
 n_normals = cal["normals"]
 normals = calls[:n_normals]
-per_view = n_normals // len(views)
-for i, e in enumerate(normals):
-    e["view"] = i if i < len(views) else (i - len(views)) // (per_view - 1)
+for e, v in zip(normals, calibration.normal_view_of(len(views), n_normals)):
+    e["view"] = v
 view_of_draw = [vi for vi in range(len(views)) for _ in calibration.KINDS]
 pseudo = []
 for (kind, pd), vi in zip(drawn, view_of_draw):

@@ -38,40 +38,43 @@ dumps = [a.split(":", 1) for a in sys.argv[1:split]]
 variants = {a.split("=", 1)[0]: json.loads(a.split("=", 1)[1]) for a in sys.argv[split + 1:]}
 
 
-def centre_direction(w2c):
-    """Unit direction from the origin to the camera centre of a world-to-camera ``[4, 4]``."""
-    c = -w2c[:3, :3].T @ w2c[:3, 3]
+def direction(camera):
+    """Unit direction ``[3]`` from the origin to ``camera``'s centre."""
+    c = camera.center.double().cpu()
     return c / c.norm()
 
 
-class ViewWeightedField:
-    """The normal-error field of the held-out views weighted by how near each view's
-    direction is to the query's: ``exp(-angle^2 / 2 sigma^2)``, scaled to sum to the views
-    counted (so the prior weighs as in the unweighted field); ``leave``: a view left out."""
+def view_kernel(dirs, u, sigma_deg, leave=None):
+    """Weights ``[V]`` of views of directions ``dirs [V, 3]`` for a query of direction ``u``:
+    ``exp(-angle^2 / 2 sigma^2)``, view ``leave`` at 0."""
+    k = torch.exp(-0.5 * (torch.arccos((dirs @ u).clamp(-1, 1)) / np.radians(sigma_deg)) ** 2)
+    if leave is not None:
+        k[leave] = 0
+    return k
 
-    def __init__(self, det, normals, maps, sure, cam, sigma_deg):
+
+class ViewWeightedField:
+    """The normal-error field of the held-out views weighted by :func:`view_kernel`, scaled to
+    sum to the views counted (so the prior weighs as in the unweighted field)."""
+
+    def __init__(self, det, maps, cams, view_of, dirs, sure, sigma_deg):
         h, w = det.working_size[::-1]
-        views = max(e["view"] for e in normals) + 1
-        self.det, self.sigma = det, np.radians(sigma_deg)
-        self.num = torch.zeros(views, len(det.cloud))
+        self.det, self.dirs, self.sigma = det, dirs, sigma_deg
+        self.num = torch.zeros(len(dirs), len(det.cloud))
         self.den = torch.zeros_like(self.num)
-        for e, m, ok in zip(normals, maps, sure):
+        for m, c, v, ok in zip(maps, cams, view_of, sure):
             if ok:
-                a, b = splat_back(det.cloud, cam(e), resize_map(m, (h, w)))
-                self.num[e["view"]] += a.cpu()
-                self.den[e["view"]] += b.cpu()
-        self.dirs = torch.stack([centre_direction(e["world_to_cam"].double()) for e in normals[:views]])
+                a, b = splat_back(det.cloud, c, resize_map(m, (h, w)))
+                self.num[v] += a.cpu()
+                self.den[v] += b.cpu()
         self.prior = float(np.median([float(m.max()) for m, ok in zip(maps, sure) if ok]))
         self.level = 1.0
         side = maps[0].shape[-1]
-        self.level = max(float(np.median([float(self.at(e, e["view"]).at(cam(e), side).max())
-                                          for e, ok in zip(normals, sure) if ok])), 1e-3 * self.prior, 1e-12)
+        self.level = max(float(np.median([float(self.at(c, v).at(c, side).max())
+                                          for c, v, ok in zip(cams, view_of, sure) if ok])), 1e-3 * self.prior, 1e-12)
 
-    def at(self, e, leave=None):
-        cosang = (self.dirs @ centre_direction(e["world_to_cam"].double())).clamp(-1, 1)
-        k = torch.exp(-0.5 * (torch.arccos(cosang) / self.sigma) ** 2)
-        if leave is not None:
-            k[leave] = 0
+    def at(self, camera, leave=None):
+        k = view_kernel(self.dirs, direction(camera), self.sigma, leave)
         k = (k * (k > 0).sum() / k.sum().clamp_min(1e-12)).float()
         values = field_values((k[:, None] * self.num).sum(0), (k[:, None] * self.den).sum(0), self.prior)
         return NormalErrorField(self.det.cloud, values, self.level)
@@ -92,63 +95,50 @@ def replay(det, data, variant):
         return combine_terms(e["terms"][None], float(w[0]), w[1:].tolist(), blur)[0]
 
     views = max(e["view"] for e in n) + 1
-    others, values, level, _ = _normal_error_fields(
-        det, [combine(e) for e in n], [cam(e) for e in n], [e["view"] for e in n], views, sure)
-    level *= variant.get("level", 1.0)
-    for v in [None, *range(views)]:
-        others(v).level = level
-    cal = {"scores": [float(others(e["view"]).normalise(combine(e), cam(e)).max()) for e in n],
-           "pose_agreement_normal": agree,
-           "uncertain_below": lo, "views": views, "tail_count": "views", "z": 6.0,
-           "predicted_false_alarm_target": 0.05, "operating_point": "pseudo",
-           "pseudo_defects": [{"kind": e["kind"], "area": e["area"], "agreement": e["agreement"],
-                               "score": float(others(e["view"]).normalise(combine(e), cam(e)).max())}
-                              for e in data["pseudo"]]}
-    cal = image_operating_point(cal)
-    field = NormalErrorField(det.cloud, values, level)
-
+    n_maps, n_cams, n_view = [combine(e) for e in n], [cam(e) for e in n], [e["view"] for e in n]
+    dirs = torch.stack([direction(c) for c in n_cams[:views]])
+    if "view_sigma" in variant:  # the field from the views near the query's direction
+        fields = ViewWeightedField(det, n_maps, n_cams, n_view, dirs, sure, variant["view_sigma"])
+        field_at = fields.at
+    else:
+        others, _, level, _ = _normal_error_fields(det, n_maps, n_cams, n_view, views, sure)
+        for v in [None, *range(views)]:
+            others(v).level = level * variant.get("level", 1.0)
+        field_at = lambda c, leave=None: others(leave)  # noqa: E731
     maps = {}
 
-    def score(e):
-        m = field.normalise(combine(e), cam(e))
-        m = m if e["region"] is None else m * e["region"]
+    def score(e, leave=None):
+        """The image score of a dumped image (its own view ``leave`` out of the field)."""
+        c = cam(e)
+        m = field_at(c, leave).normalise(combine(e), c)
+        m = m if e.get("region") is None else m * e["region"]
         if "mask" in e:
             maps[e["name"]] = resize_map(m, e["mask"].shape).numpy()
         return float(m.max())
 
-    if "view_sigma" in variant:  # the field from the views near the query's direction
-        fields = ViewWeightedField(det, n, [combine(e) for e in n], sure, cam, variant["view_sigma"])
-        cal["scores"] = [float(fields.at(e, e["view"]).normalise(combine(e), cam(e)).max()) for e in n]
-        for d, e in zip(cal["pseudo_defects"], data["pseudo"]):
-            d["score"] = float(fields.at(e, e["view"]).normalise(combine(e), cam(e)).max())
-        cal = image_operating_point(cal)
-        level = fields.level
-
-        def score(e):
-            m = fields.at(e).normalise(combine(e), cam(e))
-            m = m if e["region"] is None else m * e["region"]
-            if "mask" in e:
-                maps[e["name"]] = resize_map(m, e["mask"].shape).numpy()
-            return float(m.max())
+    n_scores = [score(e, e["view"]) for e in n]
+    p_scores = [score(e, e["view"]) for e in data["pseudo"]]
+    plain = score
     if "score_sigma" in variant:  # each score over the held-out views' near its direction
-        own = torch.tensor(cal["scores"][:views], dtype=torch.float64)
-        dirs = torch.stack([centre_direction(e["world_to_cam"].double()) for e in n[:views]])
+        own = torch.tensor(n_scores[:views], dtype=torch.float64)
 
         def expected(e, leave=None):
-            cosang = (dirs @ centre_direction(e["world_to_cam"].double())).clamp(-1, 1)
-            k = torch.exp(-0.5 * (torch.arccos(cosang) / np.radians(variant["score_sigma"])) ** 2) + 1e-3
+            k = view_kernel(dirs, direction(cam(e)), variant["score_sigma"], leave) + 1e-3
             if leave is not None:
                 k[leave] = 0
             return float((k * own).sum() / k.sum())
 
-        cal["scores"] = [sc / expected(e, e["view"]) for sc, e in zip(cal["scores"], n)]
-        for d, e in zip(cal["pseudo_defects"], data["pseudo"]):
-            d["score"] /= expected(e, e["view"])
-        cal = image_operating_point(cal)
-        plain = score
+        n_scores = [sc / expected(e, e["view"]) for sc, e in zip(n_scores, n)]
+        p_scores = [sc / expected(e, e["view"]) for sc, e in zip(p_scores, data["pseudo"])]
 
         def score(e):
             return plain(e) / expected(e)
+    cal = image_operating_point({
+        "scores": n_scores, "pose_agreement_normal": agree, "uncertain_below": lo,
+        "views": views, "tail_count": "views", "z": 6.0, "predicted_false_alarm_target": 0.05,
+        "operating_point": "pseudo",
+        "pseudo_defects": [{"kind": e["kind"], "area": e["area"], "agreement": e["agreement"], "score": sc}
+                           for e, sc in zip(data["pseudo"], p_scores)]})
     thr = cal["image_threshold"]
     verdict = lambda e, s: "uncertain" if e["agreement"] < lo else "anomalous" if s > thr else "normal"  # noqa: E731
     test = [(e, score(e)) for e in data["test"]]

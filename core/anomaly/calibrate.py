@@ -216,13 +216,13 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
         pose, c, _ = detector.locate(query)  # as detection does: exposure corrected
         return c.terms, pose_agreement(c.query, c.rendered), detector.pose_camera(pose)
 
-    normals, normal_view = [v.image for v in views], list(range(len(views)))
+    normals = [v.image for v in views]
     if statistic == "pseudo":
-        for k, v in enumerate(views):
+        for v in views:
             for _ in range(shifts):
                 dx, dy = (int(x) for x in rng.integers(-4, 5, 2))
                 normals.append(shifted(v.image, dx, dy))
-                normal_view.append(k)
+    normal_view = normal_view_of(len(views), len(normals))
     n_terms, n_agree, n_cams = [], [], []
     for k, img in enumerate(normals):
         t, a, cam = run(img)
@@ -311,6 +311,14 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     return cal
 
 
+def normal_view_of(views: int, normals: int) -> list[int]:
+    """The held-out view of each calibration normal, in :func:`calibrate`'s order: the
+    ``views`` views, then each view's shifted copies view by view (``normals`` in all, a
+    multiple of ``views``)."""
+    copies = normals // views - 1
+    return list(range(views)) + [(i - views) // copies for i in range(views, normals)]
+
+
 def _found_normals(cal: dict) -> list[bool]:
     """For each calibration normal (``scores``): whether it counts for the image threshold,
     that is its pose was found (agreement at or above ``uncertain_below``); all of them when
@@ -337,10 +345,7 @@ def _independent_normals(cal: dict) -> int:
     held, views = list(cal.get("scores") or []), int(cal.get("views") or 0)
     if cal.get("tail_count") != "views" or not views or len(held) % views:
         return len(_normal_scores(cal))
-    per_view = len(held) // views  # a view, then its shifted copies view by view
-    view_of = list(range(views)) + [(i - views) // (per_view - 1)
-                                    for i in range(views, len(held))]
-    counted = {v for v, ok in zip(view_of, _found_normals(cal)) if ok}
+    counted = {v for v, ok in zip(normal_view_of(views, len(held)), _found_normals(cal)) if ok}
     return len(counted) + len(cal.get("line_scores") or [])
 
 
