@@ -7,30 +7,71 @@ labels the test images and line photos at that threshold.
 
     python bench/issue12_term_replay.py GROUP:DUMP_DIR [...] -- NAME=JSON [...]
 
-JSON (all optional): ``"scale"`` a multiplier per term (RGB, then each feature layer) on
-the calibrated weights; ``"blur"`` the map's blur sigma (default the detector's);
-``"level"`` a multiplier on the level added to the normal-error field before dividing;
-``"view_sigma"`` (degrees) the field from the held-out views weighted by the nearness of
-their directions to the query's (:class:`ViewWeightedField`); ``"score_sigma"`` (degrees)
-each score divided by the held-out views' scores weighted so (a calibration image's own
-view left out). ``base={}`` must reproduce the dump's own scores (the largest difference
-is printed).
+JSON (all optional):
+- ``"scale"``: a multiplier per term (RGB, then each feature layer) on the calibrated weights;
+- ``"blur"``: the map's blur sigma (default the detector's);
+- ``"level"``: a multiplier on the level added to the normal-error field before dividing;
+- ``"view_sigma"`` (degrees): the field from the held-out views weighted by the nearness of
+  their directions to the query's (:class:`ViewWeightedField`);
+- ``"score_sigma"`` (degrees): each score divided by the held-out views' scores weighted so
+  (a calibration image's own view left out);
+- ``"grazing": [C0, P]``: the normalised map times ``min(1, c / C0) ** P`` per pixel, ``c``
+  the rendered ``|cos|`` between each Gaussian's shortest axis and the line of sight
+  (:func:`facing_map`; 1 off the part);
+- ``"edge": B``: the normalised map divided, per pixel, by the normals' excess at its signed
+  distance from the render's silhouette (:func:`edge_profile`, bins to B map pixels either
+  side);
+- ``"train_sigma"`` (degrees): each score divided by ``exp`` of the training views' log
+  scores (each at its own camera, :func:`training_view_scores`, cached as
+  ``train_scores.npy`` in the dump) weighted by nearness to its direction, to the power
+  ``"train_power"`` (default 1); with ``"train_floor": true`` that divisor is relative to its
+  median over the held-out views and at least 1 (no view becomes more sensitive);
+- ``"train_normals"`` (degrees): the training views' scores, times the held-out views'
+  median ratio to them near their directions, join the image threshold's normals as line
+  photos would;
+- ``"mix"`` (degrees): the tail bound's floor from a log-normal per direction instead (the
+  training views' log score near it plus the held-out views' mean residual to that, their
+  spread), averaged over directions uniform on the sphere within the training views' reach
+  (:func:`mixture_bound`).
+
+- ``"line": K``: the first K line photos (whose pose was found) join the image threshold's
+  normals as ``POST /models/{id}/good-photos`` adds them; the false alarms on 40 good
+  images are then counted on the 10 good test images and the line photos from
+  ``max(K, 20)`` on (``bench/issue12_line_split.py``'s split);
+- ``"weighted": true``: each held-out view weighted by the share of directions (uniform on
+  the sphere within the views' reach) nearest to it, in the tail's fit and the F1 choice's
+  budget (``bench/issue12_view_weights.py``'s rule, :func:`weighted_threshold`).
+
+``base={}`` must reproduce the dump's own scores (the largest difference is printed).
 Prints one row per class and variant, then the means per group.
 """
 import collections
 import json
 import sys
+from dataclasses import replace
 
 import numpy as np
 import torch
+from scipy.optimize import brentq
+from scipy.stats import t as st
 
 from core.anomaly import Detector
 from core.anomaly.agreement import uncertain_level
-from core.anomaly.calibrate import _normal_error_fields, image_operating_point
+from core.anomaly.calibrate import (
+    _normal_error_fields,
+    f1_threshold,
+    false_alarm_budget,
+    image_operating_point,
+    robust_threshold,
+)
 from core.anomaly.normal_error import NormalErrorField, field_values, splat_back
 from core.anomaly.score import combine_terms, resize_map
 from core.evaluation.evaluate import verdict_rates
 from core.evaluation.metrics import aupro, image_auroc, pixel_auroc
+from core.geometry.se3 import quaternion_to_rotation
+from core.pose.results import PoseResult
+from core.splat.cloud import rgb_to_sh
+from core.splat.raster import render
 
 torch.set_num_threads(2)
 split = sys.argv.index("--")
@@ -80,7 +121,123 @@ class ViewWeightedField:
         return NormalErrorField(self.det.cloud, values, self.level)
 
 
-def replay(det, data, variant):
+def facing_map(det, camera, size):
+    """``[size, size]``: the alpha-weighted ``|cos|`` between the Gaussians' shortest axes (their
+    normals) and the lines of sight from ``camera``, over the rendered alpha; 1 off the part."""
+    cloud = det.cloud
+    axes = quaternion_to_rotation(cloud.quats)  # [N, 3, 3], columns the Gaussian's axes
+    normal = torch.gather(axes, 2, cloud.log_scales.argmin(1)[:, None, None].expand(-1, 3, 1))[..., 0]
+    sight = torch.nn.functional.normalize(cloud.means - camera.center.to(cloud.means), dim=1)
+    cos = (normal * sight).sum(1).abs()
+    out = render(replace(cloud.detach(), colors=rgb_to_sh(cos[:, None].expand(-1, 3))), camera,
+                 torch.zeros(3, device=cloud.means.device))
+    both = torch.stack([out.image[0], out.alpha[0]])[None]
+    num, a = torch.nn.functional.interpolate(both, size=(size, size), mode="bilinear", align_corners=False)[0]
+    return torch.where(a > 0.05, num / a.clamp_min(0.05), torch.ones_like(a)).cpu()
+
+
+def signed_distance(det, camera, size, bins):
+    """``[size, size]`` integer signed distance (map pixels) from the render's silhouette
+    (alpha 0.5), positive inside, clipped to ``[-bins, bins]``."""
+    import cv2
+    out = render(det.cloud.detach(), camera, torch.zeros(3, device=det.cloud.means.device))
+    a = torch.nn.functional.interpolate(out.alpha[None], size=(size, size), mode="bilinear", align_corners=False)[0, 0]
+    inside = (a > 0.5).cpu().numpy().astype(np.uint8)
+    d = cv2.distanceTransform(inside, cv2.DIST_L2, 3) - cv2.distanceTransform(1 - inside, cv2.DIST_L2, 3)
+    return torch.from_numpy(np.clip(np.round(d), -bins, bins).astype(np.int64))
+
+
+def edge_profile(maps, dists, bins):
+    """``[2 bins + 1]`` divisors by signed distance: the normals' median per-bin peak over
+    their median peak deeper inside than ``bins``, at least 1."""
+    peaks = np.array([[float(m[d == b].max()) if (d == b).any() else np.nan for b in range(-bins, bins + 1)]
+                      for m, d in zip(maps, dists)])
+    ref = np.nanmedian(peaks[:, -1])
+    return torch.from_numpy(np.maximum(1.0, np.nan_to_num(np.nanmedian(peaks, 0) / ref, nan=1.0))).float()
+
+
+def training_view_scores(det, d):
+    """``[T, 4]``: each training view's image score at its own camera and its direction."""
+    path = f"{d}/train_scores.npy"
+    try:
+        return np.load(path)
+    except FileNotFoundError:
+        pass
+    rows = []
+    for v in det.model.train_views:
+        pose = PoseResult(v.camera.world_to_cam.to(det.device), 0.0, 0, True)
+        c = det.compare(det.working_image(v.image), pose)
+        rows.append([float(det.anomaly_map(c, pose).max()), *direction(v.camera).tolist()])
+    np.save(path, np.array(rows))
+    return np.array(rows)
+
+
+def reach_directions(train_dirs, count=4000, seed=0):
+    """``[M, 3]`` directions uniform on the sphere, those within the training views' spacing
+    (the largest nearest-neighbour angle among ``train_dirs [T, 3]``) of one of them."""
+    u = np.random.default_rng(seed).normal(size=(count, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    t = np.asarray(train_dirs)
+    nn = np.sort(np.arccos(np.clip(t @ t.T, -1, 1)), 1)[:, 1].max()
+    return u[np.arccos(np.clip(u @ t.T, -1, 1)).min(1) <= nn]
+
+
+def mixture_exceedance(log_expected, residuals, count):
+    """``P(new normal's score > T)`` as a function of ``T``, when its log score is
+    ``log_expected[u] + mean(residuals) + t_{n-1} sd(residuals) sqrt(1 + 1/n)`` at a direction
+    ``u`` drawn from ``log_expected [M]`` (``n = count``); also the range to search ``log T`` in."""
+    c, sd = float(np.mean(residuals)), float(np.std(residuals, ddof=1)) * np.sqrt(1 + 1 / count)
+    g = np.asarray(log_expected) + c
+    return (lambda x: float(st.sf((x - g) / sd, count - 1).mean())), (g.min() - 20 * sd, g.max() + 20 * sd)
+
+
+def mixture_bound(log_expected, residuals, alpha, count):
+    """The score that a new normal exceeds with probability ``alpha`` (:func:`mixture_exceedance`)."""
+    p, (a, b) = mixture_exceedance(log_expected, residuals, count)
+    return float(np.exp(brentq(lambda x: p(x) - alpha, a, b)))
+
+
+def direction_weights(held_dirs, all_dirs, count=200000, seed=0):
+    """``[V]`` weights (mean 1) of held-out views of directions ``held_dirs [V, 3]``: the share
+    of directions uniform on the sphere, within the largest nearest-neighbour angle of
+    ``all_dirs [A, 3]`` of one of them, nearest to each view."""
+    u = np.random.default_rng(seed).normal(size=(count, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    a, h = np.asarray(all_dirs), np.asarray(held_dirs)
+    reach = np.sort(np.arccos(np.clip(a @ a.T, -1, 1)), 1)[:, 1].max()
+    owner = np.argmax(u[np.arccos(np.clip(u @ a.T, -1, 1)).min(1) <= reach] @ h.T, 1)
+    w = np.bincount(owner, minlength=len(h)).astype(float)
+    return w / w.mean()
+
+
+def weighted_threshold(scores, view_of, w_view, defects, z=6.0, alpha=0.05):
+    """The image threshold with each normal (``scores``, of held-out views ``view_of``) weighed
+    ``w_view[view] / (normals of that view)``: the log-normal tail bound of the weighted fit
+    (its count the views' effective number), the highest F1 against ``defects`` above it
+    whose weighted false alarms are within the budget, at most the robust cap."""
+    sc, view_of = np.asarray(scores), np.asarray(view_of)
+    w = w_view[view_of] / np.bincount(view_of, minlength=len(w_view))[view_of]
+    x = np.log(sc)
+    m = np.average(x, weights=w)
+    sd = np.sqrt(np.average((x - m) ** 2, weights=w) * len(x) / (len(x) - 1))
+    wv = np.bincount(view_of, weights=w, minlength=len(w_view))
+    n = wv.sum() ** 2 / (wv ** 2).sum()
+    floor = float(np.exp(m + st.ppf(1 - alpha, n - 1) * sd * np.sqrt(1 + 1 / n)))
+    d = np.asarray(defects)
+    values = np.unique(np.concatenate([sc, d]))
+    cuts = [floor] + [t for t in (values[:-1] + values[1:]) / 2 if t > floor] + [values[-1] * (1 + 1e-9)]
+    best, best_f1, budget = cuts[-1], -1.0, false_alarm_budget(len(sc))
+    for t in cuts:
+        if w[sc > t].sum() / w.sum() > budget:
+            continue
+        tp, fp = (d > t).sum(), (sc > t).sum()
+        f1 = 2 * tp / (2 * tp + fp + len(d) - tp)
+        if f1 > best_f1:
+            best, best_f1 = t, f1
+    return min(best, robust_threshold(list(sc), z))
+
+
+def replay(det, data, variant, d=None):
     n = data["normals"]
     cam = lambda e: det.pose_camera_of(e["world_to_cam"])  # noqa: E731
     agree = [e["agreement"] for e in n]
@@ -112,10 +269,30 @@ def replay(det, data, variant):
         c = cam(e)
         m = field_at(c, leave).normalise(combine(e), c)
         m = m if e.get("region") is None else m * e["region"]
+        if "grazing" in variant:
+            c0, power = variant["grazing"]
+            m = m * (facing_map(det, c, m.shape[-1]) / c0).clamp(max=1.0) ** power
         if "mask" in e:
             maps[e["name"]] = resize_map(m, e["mask"].shape).numpy()
         return float(m.max())
 
+    if "edge" in variant:  # the normals' excess by distance from the silhouette taken out
+        bins, base_score, side = variant["edge"], score, n_maps[0].shape[-1]
+        dist = lambda e: signed_distance(det, cam(e), side, bins)  # noqa: E731
+        n_norm = [field_at(c, v).normalise(m, c) for m, c, v in zip(n_maps, n_cams, n_view)]
+        n_dist = [dist(e) for e in n]
+        profiles = {v: edge_profile([m for m, w, ok in zip(n_norm, n_view, sure) if ok and w != v],
+                                    [d for d, w, ok in zip(n_dist, n_view, sure) if ok and w != v], bins)
+                    for v in [None, *range(views)]}
+
+        def score(e, leave=None):
+            base_score(e, leave)
+            c = cam(e)
+            m = field_at(c, leave).normalise(combine(e), c) / profiles[leave][dist(e) + bins]
+            m = m if e.get("region") is None else m * e["region"]
+            if "mask" in e:
+                maps[e["name"]] = resize_map(m, e["mask"].shape).numpy()
+            return float(m.max())
     n_scores = [score(e, e["view"]) for e in n]
     p_scores = [score(e, e["view"]) for e in data["pseudo"]]
     plain = score
@@ -133,16 +310,73 @@ def replay(det, data, variant):
 
         def score(e):
             return plain(e) / expected(e)
-    cal = image_operating_point({
+    if "train_sigma" in variant:  # each score over the training views' near its direction
+        tr = torch.from_numpy(training_view_scores(det, d))
+        power = variant.get("train_power", 1.0)
+
+        def expected_raw(e):
+            k = view_kernel(tr[:, 1:], direction(cam(e)), variant["train_sigma"]) + 1e-6
+            return float(torch.exp(power * (k * tr[:, 0].log()).sum() / k.sum()))
+
+        ref = float(np.median([expected_raw(e) for e in n[:views]])) if variant.get("train_floor") else None
+
+        def expected(e):
+            return expected_raw(e) if ref is None else max(1.0, expected_raw(e) / ref)
+
+        n_scores = [sc / expected(e) for sc, e in zip(n_scores, n)]
+        p_scores = [sc / expected(e) for sc, e in zip(p_scores, data["pseudo"])]
+        unscaled = score
+
+        def score(e):
+            return unscaled(e) / expected(e)
+    extra = []
+    if "train_normals" in variant:  # the training views, scaled to the held-out views, as normals
+        tr = torch.from_numpy(training_view_scores(det, d))
+
+        def near(e):
+            k = view_kernel(tr[:, 1:], direction(cam(e)), variant["train_normals"]) + 1e-6
+            return float(torch.exp((k * tr[:, 0].log()).sum() / k.sum()))
+
+        ratio = float(np.median([sc / near(e) for sc, e, ok in zip(n_scores, n, sure) if ok]))
+        extra = (tr[:, 0] * ratio).tolist()
+    k_line = variant.get("line", 0)  # the first K line photos join the normals, as the service adds them
+    added = [score(e) for e in data["line"][:k_line] if e["agreement"] >= lo]
+    cal = image_operating_point({"line_scores": extra + added,
         "scores": n_scores, "pose_agreement_normal": agree, "uncertain_below": lo,
         "views": views, "tail_count": "views", "z": 6.0, "predicted_false_alarm_target": 0.05,
         "operating_point": "pseudo",
         "pseudo_defects": [{"kind": e["kind"], "area": e["area"], "agreement": e["agreement"], "score": sc}
                            for e, sc in zip(data["pseudo"], p_scores)]})
+    if "mix" in variant:  # the floor from a log-normal per direction, over the directions
+        tr = torch.from_numpy(training_view_scores(det, d))
+
+        def log_near(u):
+            k = view_kernel(tr[:, 1:], u, variant["mix"]) + 1e-6
+            return float((k * tr[:, 0].log()).sum() / k.sum())
+
+        ok = [i for i, a in enumerate(agree) if a >= lo] or list(range(len(n)))
+        res = [np.log(n_scores[i]) - log_near(direction(n_cams[i])) for i in ok]
+        grid = reach_directions(tr[:, 1:].numpy())
+        g = [log_near(torch.from_numpy(u)) for u in grid]
+        count = len({n_view[i] for i in ok})
+        floor = mixture_bound(g, res, 0.05, count)
+        normals = [n_scores[i] for i in ok]
+        conf = [p["score"] for p in cal["pseudo_defects"] if p["agreement"] >= lo] or [p["score"] for p in cal["pseudo_defects"]]
+        cal["image_threshold"] = min(f1_threshold(normals, conf, false_alarm_budget(len(normals)), floor),
+                                     robust_threshold(normals, 6.0))
+        cal["predicted_false_alarm_rate"] = mixture_exceedance(g, res, count)[0](np.log(cal["image_threshold"]))
+    if variant.get("weighted"):
+        ok = [i for i, a in enumerate(agree) if a >= lo] or list(range(len(n)))
+        held = dirs.numpy()
+        w_view = direction_weights(held, np.concatenate([training_view_scores(det, d)[:, 1:], held]))
+        w_view = np.concatenate([w_view, np.ones(len(added))])  # a line photo: a view of weight 1
+        conf = [p["score"] for p in cal["pseudo_defects"] if p["agreement"] >= lo] or [p["score"] for p in cal["pseudo_defects"]]
+        cal["image_threshold"] = weighted_threshold([n_scores[i] for i in ok] + added,
+                                                    [n_view[i] for i in ok] + list(range(views, views + len(added))), w_view, conf)
     thr = cal["image_threshold"]
     verdict = lambda e, s: "uncertain" if e["agreement"] < lo else "anomalous" if s > thr else "normal"  # noqa: E731
     test = [(e, score(e)) for e in data["test"]]
-    line = [(e, score(e)) for e in data["line"]]
+    line = [(e, score(e)) for e in data["line"][max(k_line, 20 if k_line else 0):]]
     labels = [e["label"] for e, _ in test]
     r = verdict_rates([verdict(e, s) for e, s in test], labels)
     goods = [verdict(e, s) for e, s in test + line if not e.get("label")]
@@ -168,7 +402,7 @@ for group, d in dumps:
     det.pose_camera_of = lambda w2c, det=det: det.model.train_views[0].camera.with_pose(w2c.to(det.device))
     data = torch.load(f"{d}/terms.pt", weights_only=False)
     for name, v in variants.items():
-        r = replay(det, data, v)
+        r = replay(det, data, v, d)
         rows[group][name].append(r)
         pt = "/".join(f"{100 * r['per_type'][t]:.0f}" for t in ("Burrs", "Missing", "Stains"))
         print(f"| {group} | {d.rstrip('/').split('/')[-1]} | {name} | {r['threshold']:.3f} | {r['f1']:.3f} | {r['fa']:.0%} | "
