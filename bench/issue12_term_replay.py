@@ -25,7 +25,9 @@ JSON (all optional):
   scores (each at its own camera, :func:`training_view_scores`, cached as
   ``train_scores.npy`` in the dump) weighted by nearness to its direction, to the power
   ``"train_power"`` (default 1); with ``"train_floor": true`` that divisor is relative to its
-  median over the held-out views and at least 1 (no view becomes more sensitive);
+  median over the held-out views and at least 1 (no view becomes more sensitive); with
+  ``"raw_spread": true`` the tail bound's spread is at least the raw scores' (the
+  normalisation is not trusted to explain the normals' spread);
 - ``"train_normals"`` (degrees): the training views' scores, times the held-out views'
   median ratio to them near their directions, join the image threshold's normals as line
   photos would;
@@ -323,6 +325,7 @@ def replay(det, data, variant, d=None):
         def expected(e):
             return expected_raw(e) if ref is None else max(1.0, expected_raw(e) / ref)
 
+        raw_n_scores = n_scores
         n_scores = [sc / expected(e) for sc, e in zip(n_scores, n)]
         p_scores = [sc / expected(e) for sc, e in zip(p_scores, data["pseudo"])]
         unscaled = score
@@ -365,6 +368,17 @@ def replay(det, data, variant, d=None):
         cal["image_threshold"] = min(f1_threshold(normals, conf, false_alarm_budget(len(normals)), floor),
                                      robust_threshold(normals, 6.0))
         cal["predicted_false_alarm_rate"] = mixture_exceedance(g, res, count)[0](np.log(cal["image_threshold"]))
+    if variant.get("raw_spread"):  # the tail's spread at least the raw scores' (train_sigma)
+        ok = [i for i, a in enumerate(agree) if a >= lo] or list(range(len(n)))
+        normals = [n_scores[i] for i in ok] + added
+        raw = [raw_n_scores[i] for i in ok] + [unscaled(e) for e in data["line"][:k_line] if e["agreement"] >= lo]
+        count = len({n_view[i] for i in ok}) + len(added)
+        spread = max(np.log(raw).std(ddof=1), np.log(normals).std(ddof=1)) * np.sqrt(1 + 1 / count)
+        floor = float(np.exp(np.log(normals).mean() + st.ppf(0.95, count - 1) * spread))
+        conf = [p["score"] for p in cal["pseudo_defects"] if p["agreement"] >= lo] or [p["score"] for p in cal["pseudo_defects"]]
+        cal["image_threshold"] = min(f1_threshold(normals, conf, false_alarm_budget(len(normals)), floor),
+                                     robust_threshold(normals, 6.0))
+        cal["predicted_false_alarm_rate"] = float(st.sf((np.log(cal["image_threshold"]) - np.log(normals).mean()) / spread, count - 1))
     if variant.get("weighted"):
         ok = [i for i, a in enumerate(agree) if a >= lo] or list(range(len(n)))
         held = dirs.numpy()
