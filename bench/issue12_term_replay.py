@@ -39,7 +39,8 @@ JSON (all optional):
 - ``"line": K``: the first K line photos (whose pose was found) join the image threshold's
   normals as ``POST /models/{id}/good-photos`` adds them; the false alarms on 40 good
   images are then counted on the 10 good test images and the line photos from
-  ``max(K, 20)`` on (``bench/issue12_line_split.py``'s split);
+  ``max(K, 20)`` on (``bench/issue12_line_split.py``'s split; ``"count_from": 20`` with K = 0
+  counts today's on the same 20);
 - ``"weighted": true``: each held-out view weighted by the share of directions (uniform on
   the sphere within the views' reach) nearest to it, in the tail's fit and the F1 choice's
   budget (``bench/issue12_view_weights.py``'s rule, :func:`weighted_threshold`).
@@ -390,7 +391,7 @@ def replay(det, data, variant, d=None):
     thr = cal["image_threshold"]
     verdict = lambda e, s: "uncertain" if e["agreement"] < lo else "anomalous" if s > thr else "normal"  # noqa: E731
     test = [(e, score(e)) for e in data["test"]]
-    line = [(e, score(e)) for e in data["line"][max(k_line, 20 if k_line else 0):]]
+    line = [(e, score(e)) for e in data["line"][variant.get("count_from", max(k_line, 20 if k_line else 0)):]]
     labels = [e["label"] for e, _ in test]
     r = verdict_rates([verdict(e, s) for e, s in test], labels)
     goods = [verdict(e, s) for e, s in test + line if not e.get("label")]

@@ -401,8 +401,9 @@ def image_operating_point(cal: dict) -> dict:
 MAX_LINE_SCORES = 1000  # good line photos kept for the image threshold (the newest)
 # good line photos to add before the false-alarm rate can be trusted: a good part's score
 # grows towards the part's side, and the few held-out side views do not bound that tail
-# (7-11 % false alarms measured with the held-out views alone, 5 % and 2 % with 20 photos,
-# on parts never tuned on; docs/RESULTS.md, thirty-second session)
+# (on three sets of parts never tuned on: 7.0, 11.0 and 4.2 % false alarms with the
+# held-out views alone, 5.0, 2.0 and 11.7 % with 20 photos; on the third the photos, many
+# seen from above, lowered two thresholds; docs/RESULTS.md, 32nd and 33rd sessions)
 RECOMMENDED_LINE_PHOTOS = 20
 
 
@@ -414,7 +415,7 @@ def line_photo_advice(cal: dict) -> str | None:
     if not cal.get("image_threshold") or have >= RECOMMENDED_LINE_PHOTOS:
         return None
     return (f"{have} good photos from the line are among the normals of the image threshold; "
-            f"the held-out views alone under-count good parts seen from the side (7-11 % "
+            f"the held-out views alone under-count good parts seen from the side (4-11 % "
             f"false alarms were measured on parts never tuned on): add at least "
             f"{RECOMMENDED_LINE_PHOTOS - have} more (`splatpose calibrate MODEL --add-good DIR` "
             f"or POST /models/{{id}}/good-photos)")
