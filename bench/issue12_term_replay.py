@@ -53,6 +53,7 @@ import json
 import sys
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import torch
 from scipy.optimize import brentq
@@ -142,7 +143,6 @@ def facing_map(det, camera, size):
 def signed_distance(det, camera, size, bins):
     """``[size, size]`` integer signed distance (map pixels) from the render's silhouette
     (alpha 0.5), positive inside, clipped to ``[-bins, bins]``."""
-    import cv2
     out = render(det.cloud.detach(), camera, torch.zeros(3, device=det.cloud.means.device))
     a = torch.nn.functional.interpolate(out.alpha[None], size=(size, size), mode="bilinear", align_corners=False)[0, 0]
     inside = (a > 0.5).cpu().numpy().astype(np.uint8)
@@ -171,13 +171,21 @@ def training_view_scores(det, d):
         pose = PoseResult(v.camera.world_to_cam.to(det.device), 0.0, 0, True)
         c = det.compare(det.working_image(v.image), pose)
         rows.append([float(det.anomaly_map(c, pose).max()), *direction(v.camera).tolist()])
-    np.save(path, np.array(rows))
-    return np.array(rows)
+    rows = np.array(rows)
+    np.save(path, rows)
+    return rows
+
+
+def training_log_near(tr, u, sigma_deg):
+    """The training views' (``tr [T, 4]``, :func:`training_view_scores`) log score near the
+    direction ``u [3]``: their mean weighted by :func:`view_kernel`."""
+    k = view_kernel(tr[:, 1:], u, sigma_deg) + 1e-6
+    return float((k * tr[:, 0].log()).sum() / k.sum())
 
 
 def reach_directions(train_dirs, count=4000, seed=0):
-    """``[M, 3]`` directions uniform on the sphere, those within the training views' spacing
-    (the largest nearest-neighbour angle among ``train_dirs [T, 3]``) of one of them."""
+    """``[M, 3]`` of ``count`` directions uniform on the sphere, those within the views'
+    spacing (the largest nearest-neighbour angle among ``train_dirs [T, 3]``) of one of them."""
     u = np.random.default_rng(seed).normal(size=(count, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     t = np.asarray(train_dirs)
@@ -202,14 +210,9 @@ def mixture_bound(log_expected, residuals, alpha, count):
 
 def direction_weights(held_dirs, all_dirs, count=200000, seed=0):
     """``[V]`` weights (mean 1) of held-out views of directions ``held_dirs [V, 3]``: the share
-    of directions uniform on the sphere, within the largest nearest-neighbour angle of
-    ``all_dirs [A, 3]`` of one of them, nearest to each view."""
-    u = np.random.default_rng(seed).normal(size=(count, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    a, h = np.asarray(all_dirs), np.asarray(held_dirs)
-    reach = np.sort(np.arccos(np.clip(a @ a.T, -1, 1)), 1)[:, 1].max()
-    owner = np.argmax(u[np.arccos(np.clip(u @ a.T, -1, 1)).min(1) <= reach] @ h.T, 1)
-    w = np.bincount(owner, minlength=len(h)).astype(float)
+    of :func:`reach_directions` (of ``all_dirs [A, 3]``) nearest to each view."""
+    owner = np.argmax(reach_directions(all_dirs, count, seed) @ np.asarray(held_dirs).T, 1)
+    w = np.bincount(owner, minlength=len(held_dirs)).astype(float)
     return w / w.mean()
 
 
@@ -318,8 +321,7 @@ def replay(det, data, variant, d=None):
         power = variant.get("train_power", 1.0)
 
         def expected_raw(e):
-            k = view_kernel(tr[:, 1:], direction(cam(e)), variant["train_sigma"]) + 1e-6
-            return float(torch.exp(power * (k * tr[:, 0].log()).sum() / k.sum()))
+            return float(np.exp(power * training_log_near(tr, direction(cam(e)), variant["train_sigma"])))
 
         ref = float(np.median([expected_raw(e) for e in n[:views]])) if variant.get("train_floor") else None
 
@@ -338,8 +340,7 @@ def replay(det, data, variant, d=None):
         tr = torch.from_numpy(training_view_scores(det, d))
 
         def near(e):
-            k = view_kernel(tr[:, 1:], direction(cam(e)), variant["train_normals"]) + 1e-6
-            return float(torch.exp((k * tr[:, 0].log()).sum() / k.sum()))
+            return float(np.exp(training_log_near(tr, direction(cam(e)), variant["train_normals"])))
 
         ratio = float(np.median([sc / near(e) for sc, e, ok in zip(n_scores, n, sure) if ok]))
         extra = (tr[:, 0] * ratio).tolist()
@@ -351,41 +352,31 @@ def replay(det, data, variant, d=None):
         "operating_point": "pseudo",
         "pseudo_defects": [{"kind": e["kind"], "area": e["area"], "agreement": e["agreement"], "score": sc}
                            for e, sc in zip(data["pseudo"], p_scores)]})
+    ok = [i for i, a in enumerate(agree) if a >= lo] or list(range(len(n)))  # the normals that count
+    conf = [p["score"] for p in cal["pseudo_defects"] if p["agreement"] >= lo] or [p["score"] for p in cal["pseudo_defects"]]
+
+    def above(normals, floor):
+        """The highest-F1 threshold at or above ``floor`` within the budget, at most the cap."""
+        return min(f1_threshold(normals, conf, false_alarm_budget(len(normals)), floor), robust_threshold(normals, 6.0))
     if "mix" in variant:  # the floor from a log-normal per direction, over the directions
         tr = torch.from_numpy(training_view_scores(det, d))
-
-        def log_near(u):
-            k = view_kernel(tr[:, 1:], u, variant["mix"]) + 1e-6
-            return float((k * tr[:, 0].log()).sum() / k.sum())
-
-        ok = [i for i, a in enumerate(agree) if a >= lo] or list(range(len(n)))
-        res = [np.log(n_scores[i]) - log_near(direction(n_cams[i])) for i in ok]
-        grid = reach_directions(tr[:, 1:].numpy())
-        g = [log_near(torch.from_numpy(u)) for u in grid]
+        res = [np.log(n_scores[i]) - training_log_near(tr, direction(n_cams[i]), variant["mix"]) for i in ok]
+        g = [training_log_near(tr, torch.from_numpy(u), variant["mix"]) for u in reach_directions(tr[:, 1:].numpy())]
         count = len({n_view[i] for i in ok})
-        floor = mixture_bound(g, res, 0.05, count)
         normals = [n_scores[i] for i in ok]
-        conf = [p["score"] for p in cal["pseudo_defects"] if p["agreement"] >= lo] or [p["score"] for p in cal["pseudo_defects"]]
-        cal["image_threshold"] = min(f1_threshold(normals, conf, false_alarm_budget(len(normals)), floor),
-                                     robust_threshold(normals, 6.0))
+        cal["image_threshold"] = above(normals, mixture_bound(g, res, 0.05, count))
         cal["predicted_false_alarm_rate"] = mixture_exceedance(g, res, count)[0](np.log(cal["image_threshold"]))
     if variant.get("raw_spread"):  # the tail's spread at least the raw scores' (train_sigma)
-        ok = [i for i, a in enumerate(agree) if a >= lo] or list(range(len(n)))
         normals = [n_scores[i] for i in ok] + added
         raw = [raw_n_scores[i] for i in ok] + [unscaled(e) for e in data["line"][:k_line] if e["agreement"] >= lo]
         count = len({n_view[i] for i in ok}) + len(added)
         spread = max(np.log(raw).std(ddof=1), np.log(normals).std(ddof=1)) * np.sqrt(1 + 1 / count)
-        floor = float(np.exp(np.log(normals).mean() + st.ppf(0.95, count - 1) * spread))
-        conf = [p["score"] for p in cal["pseudo_defects"] if p["agreement"] >= lo] or [p["score"] for p in cal["pseudo_defects"]]
-        cal["image_threshold"] = min(f1_threshold(normals, conf, false_alarm_budget(len(normals)), floor),
-                                     robust_threshold(normals, 6.0))
+        cal["image_threshold"] = above(normals, float(np.exp(np.log(normals).mean() + st.ppf(0.95, count - 1) * spread)))
         cal["predicted_false_alarm_rate"] = float(st.sf((np.log(cal["image_threshold"]) - np.log(normals).mean()) / spread, count - 1))
     if variant.get("weighted"):
-        ok = [i for i, a in enumerate(agree) if a >= lo] or list(range(len(n)))
         held = dirs.numpy()
         w_view = direction_weights(held, np.concatenate([training_view_scores(det, d)[:, 1:], held]))
         w_view = np.concatenate([w_view, np.ones(len(added))])  # a line photo: a view of weight 1
-        conf = [p["score"] for p in cal["pseudo_defects"] if p["agreement"] >= lo] or [p["score"] for p in cal["pseudo_defects"]]
         cal["image_threshold"] = weighted_threshold([n_scores[i] for i in ok] + added,
                                                     [n_view[i] for i in ok] + list(range(views, views + len(added))), w_view, conf)
     thr = cal["image_threshold"]
@@ -396,8 +387,7 @@ def replay(det, data, variant, d=None):
     r = verdict_rates([verdict(e, s) for e, s in test], labels)
     goods = [verdict(e, s) for e, s in test + line if not e.get("label")]
     stains = [(s, e["label"]) for e, s in test if e["type"] in ("good", "Stains")]
-    conf = [d for d in cal["pseudo_defects"] if d["agreement"] >= lo] or cal["pseudo_defects"]
-    return {"threshold": thr, "cal_recall": np.mean([d["score"] > thr for d in conf]),
+    return {"threshold": thr, "cal_recall": np.mean([sc > thr for sc in conf]),
             "cal_fa": cal["predicted_false_alarm_rate"], "f1": r["image_f1_at_threshold"], "fa": r["false_alarm_rate"],
             "recall": r["recall"], "fa40": np.mean([v == "anomalous" for v in goods if v != "uncertain"]),
             "auroc": image_auroc([s for _, s in test], labels),
