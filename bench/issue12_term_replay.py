@@ -41,6 +41,11 @@ JSON (all optional):
   images are then counted on the 10 good test images and the line photos from
   ``max(K, 20)`` on (``bench/issue12_line_split.py``'s split; ``"count_from": 20`` with K = 0
   counts today's on the same 20);
+- ``"conformal": true``: with at least 19 line photos among the normals, the image
+  threshold is at least the k-th largest of their scores, ``k = floor(0.05 (K + 1))``, over
+  the cap (a new good photo exchangeable with them exceeds it with probability at most 5 %);
+  ``"conformal": "cap"`` / ``"defects"``: the k-th largest of those at most the cap / the
+  pseudo-defects' median score;
 - ``"weighted": true``: each held-out view weighted by the share of directions (uniform on
   the sphere within the views' reach) nearest to it, in the tail's fit and the F1 choice's
   budget (``bench/issue12_view_weights.py``'s rule, :func:`weighted_threshold`).
@@ -379,6 +384,13 @@ def replay(det, data, variant, d=None):
         w_view = np.concatenate([w_view, np.ones(len(added))])  # a line photo: a view of weight 1
         cal["image_threshold"] = weighted_threshold([n_scores[i] for i in ok] + added,
                                                     [n_view[i] for i in ok] + list(range(views, views + len(added))), w_view, conf)
+    if variant.get("conformal") and len(added) >= 19:  # at least the k-th largest line photo, over the cap
+        k = int(0.05 * (len(added) + 1))
+        top = {"cap": cal["robust_threshold"], "defects": float(np.median(conf))}.get(variant["conformal"], np.inf)
+        under = sorted(s for s in added if s <= top)
+        print(variant["conformal"], f"top {top:.3g}", "photos", " ".join(f"{s:.3g}" for s in sorted(added)[-5:]), file=sys.stderr)
+        if len(under) >= k:
+            cal["image_threshold"] = max(cal["image_threshold"], under[-k])
     thr = cal["image_threshold"]
     verdict = lambda e, s: "uncertain" if e["agreement"] < lo else "anomalous" if s > thr else "normal"  # noqa: E731
     test = [(e, score(e)) for e in data["test"]]
