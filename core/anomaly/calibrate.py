@@ -243,7 +243,7 @@ def calibrate(detector, views: list[View], *, statistic: str = "pseudo", shifts:
     n_scores = [float(m.max()) for m in n_maps]
     cal = {"sensitivity": 0.5, "term_weights": weights,
            "feature_distance": detector.feature_distance, "rgb_shift": detector.rgb_shift,
-           "rgb_subpixel": detector.rgb_subpixel,
+           "rgb_subpixel": detector.rgb_subpixel, "rgb_orbit": detector.rgb_orbit,
            "views": len(views),
            "normals": len(normals), "scores": n_scores, "score_min": min(n_scores),
            "score_max": max(n_scores), "pose_agreement_normal": n_agree}

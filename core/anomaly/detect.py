@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from ..geometry.camera import Camera
+from ..geometry.se3 import orbits
 from ..io.foreground import isolate
 from ..io.images import decode_image, resize_image
 from ..io.model_dir import ProductModel
@@ -42,7 +43,7 @@ from .agreement import (
 from .exposure import Exposure, correct, correction_fits_better, fit_exposure, part_pixels
 from .features import FeatureExtractor
 from .normal_error import NormalErrorField
-from .score import FEATURE_DISTANCES, combine_terms, error_terms, resize_map
+from .score import FEATURE_DISTANCES, combine_terms, error_terms, resize_map, rgb_error
 
 STATION_RULES = ("plate", "border")  # isolation rules that took a station background away
 NORMAL_ERROR = "normal_error"  # the model's extras key of the normal-error field (calibration)
@@ -65,6 +66,13 @@ class DetectConfig:
     # drawn a fraction of a pixel off matches); recorded by a calibration like the shift
     # (calibrations from before it: 1)
     rgb_subpixel: int = 3
+    # ... and the smallest over the render at the pose and at the camera turned by this angle
+    # (radians) either way about its x and y axes through the part's centre
+    # (core.geometry.se3.orbits): a thin gap or an edge seen almost edge-on changes with a
+    # turn of a few milliradians more than the model renders it right, a defect does not.
+    # Chosen on seed 211 (docs/RESULTS.md, thirty-fourth session); recorded by a calibration
+    # like the shift (calibrations from before it: 0, no turns)
+    rgb_orbit: float = 0.012
     min_side: int = 16  # smaller query images are rejected
     # an exposure drift (core.anomaly.exposure.Exposure.drift) above this, where the correction
     # also lowers the photometric loss at the pose found: the pose is refined again on the
@@ -106,6 +114,8 @@ class DetectConfig:
             raise ValueError(f"rgb_shift must be >= 0, got {self.rgb_shift}")
         if self.rgb_subpixel < 1:
             raise ValueError(f"rgb_subpixel must be >= 1, got {self.rgb_subpixel}")
+        if not 0 <= self.rgb_orbit < 0.5:
+            raise ValueError(f"rgb_orbit must be in [0, 0.5) radians, got {self.rgb_orbit}")
         if not self.restart_loss_ratio >= 1:
             raise ValueError(f"restart_loss_ratio must be >= 1, got {self.restart_loss_ratio}")
         if self.masked_finalists is not None and self.masked_finalists < 1:
@@ -182,6 +192,7 @@ class Detector:
         self.device = torch.device(device)
         self.extractor = extractor or FeatureExtractor.shared(device=self.device)
         self.cloud = model.cloud.to(self.device)
+        self.centre = self.cloud.means.median(dim=0).values  # [3]: the pivot of rgb_orbit
         if not model.train_views:
             raise ValueError("the model has no training views")
         descriptors = model.extras.get("descriptors")
@@ -214,6 +225,7 @@ class Detector:
                                  else self.config.feature_distance)
         self.rgb_shift = int(cal.get("rgb_shift", 0) if cal else self.config.rgb_shift)
         self.rgb_subpixel = int(cal.get("rgb_subpixel", 1) if cal else self.config.rgb_subpixel)
+        self.rgb_orbit = float(cal.get("rgb_orbit", 0.0) if cal else self.config.rgb_orbit)
         thr = cal.get("image_threshold") or 1.0
         self.score_spread = float(cal.get("score_spread") or 0.1 * abs(thr))
         # below this pose agreement the answer is "uncertain" (None: never)
@@ -469,7 +481,22 @@ class Detector:
         terms = error_terms(query, rendered, self.extractor, size=self.config.score_size,
                             feature_distance=self.feature_distance, rgb_shift=self.rgb_shift,
                             rgb_subpixel=self.rgb_subpixel)
+        if self.rgb_orbit > 0:
+            terms[:, :1] = torch.minimum(terms[:, :1], self._orbit_rgb(query, pose))
         return Comparison(terms, rendered, alpha, query, exposure)
+
+    def _orbit_rgb(self, query: Tensor, pose: PoseResult) -> Tensor:
+        """The RGB term ``[1, 1, S, S]`` of ``query`` against the renders at the pose's camera
+        turned by ``rgb_orbit`` (:func:`core.geometry.se3.orbits`), the smallest of them,
+        matched within ``rgb_shift`` whole pixels of the score grid (in thirds, as the pose's
+        own term, they took 1 s on 2 CPU cores and found about as much)."""
+        cam = self.pose_camera(pose).to(self.device)
+        renders = torch.stack([
+            render(self.cloud, cam.with_pose(w2c), self.background).image.clamp(0, 1)
+            for w2c in orbits(cam.world_to_cam, self.centre, self.rgb_orbit)])
+        err = rgb_error(query[None].expand(len(renders), -1, -1, -1).to(self.device), renders,
+                        self.config.score_size, self.rgb_shift)  # whole steps: 1/10 the time
+        return err.amin(0, keepdim=True)
 
     def pose_camera(self, pose: PoseResult) -> Camera:
         """The camera of ``pose`` at the working size."""

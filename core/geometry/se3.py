@@ -114,6 +114,21 @@ def invert_rigid(transform: Tensor) -> Tensor:
     return out
 
 
+def orbits(world_to_cam: Tensor, pivot: Tensor, angle: float) -> Tensor:
+    """The camera ``world_to_cam [4, 4]`` turned by ``+-angle`` (radians) about its own x and
+    y axes through ``pivot [3]`` (world coordinates): ``[4, 4, 4]``, the turns about +x, -x,
+    +y, -y. The pivot stays where it is in the image's centre line; what lies in front of or
+    behind it moves by parallax, as when the camera looks from a slightly other direction."""
+    w2c = world_to_cam.double()
+    p = pivot.to(w2c).reshape(3)
+    axes = torch.stack([w2c[0, :3], -w2c[0, :3], w2c[1, :3], -w2c[1, :3]])  # in the world
+    turn = torch.eye(4, dtype=w2c.dtype, device=w2c.device).repeat(4, 1, 1)
+    rot = so3_exp(axes * angle)
+    turn[:, :3, :3] = rot.transpose(-1, -2)  # the world turned back: the camera turned on
+    turn[:, :3, 3] = p - (rot.transpose(-1, -2) @ p)
+    return (w2c @ turn).to(world_to_cam.dtype)
+
+
 # --- quaternions (w, x, y, z) ----------------------------------------------------------
 def quaternion_to_rotation(q: Tensor) -> Tensor:
     """Rotation matrix ``[..., 3, 3]`` of a quaternion ``q [..., 4]`` (wxyz, normalised here)."""

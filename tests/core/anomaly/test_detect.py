@@ -35,18 +35,47 @@ def test_a_calibration_keeps_its_rgb_shift(tiny_model):
     cal = model.metadata["calibration"]
     assert cal["rgb_shift"] == DetectConfig().rgb_shift == 1
     assert cal["rgb_subpixel"] == DetectConfig().rgb_subpixel == 3
-    det = Detector(model, config=DetectConfig(rgb_shift=3, rgb_subpixel=1))
-    assert (det.rgb_shift, det.rgb_subpixel) == (1, 3)  # calibrated so
+    assert cal["rgb_orbit"] == DetectConfig().rgb_orbit == 0.012
+    det = Detector(model, config=DetectConfig(rgb_shift=3, rgb_subpixel=1, rgb_orbit=0.0))
+    assert (det.rgb_shift, det.rgb_subpixel, det.rgb_orbit) == (1, 3, 0.012)  # calibrated so
     old = dict(cal)
-    del old["rgb_shift"], old["rgb_subpixel"]  # calibrated before the options existed
+    del old["rgb_shift"], old["rgb_subpixel"], old["rgb_orbit"]  # from before the options
     model.metadata["calibration"] = old
-    assert (Detector(model).rgb_shift, Detector(model).rgb_subpixel) == (0, 1)
+    det = Detector(model)
+    assert (det.rgb_shift, det.rgb_subpixel, det.rgb_orbit) == (0, 1, 0.0)
     with pytest.raises(ValueError, match="rgb_shift"):
         DetectConfig(rgb_shift=-1)
     with pytest.raises(ValueError, match="rgb_subpixel"):
         DetectConfig(rgb_subpixel=0)
     with pytest.raises(ValueError, match="masked_finalists"):
         DetectConfig(masked_finalists=0)
+    with pytest.raises(ValueError, match="rgb_orbit"):
+        DetectConfig(rgb_orbit=-0.01)
+
+
+def test_the_turned_renders_lower_an_edge_not_a_defect(tiny_model, tiny_class):
+    from core.io import load_mad_test
+
+    det = Detector.load(tiny_model)
+    image = next(it for it in load_mad_test(tiny_class, 40) if it.label == 0).image.clone()
+    query = det.working_image(image)
+    pose, _, _ = det.locate(query)
+    obj = (1 - image).amax(0) > 0.1
+    ys, xs = obj.nonzero(as_tuple=True)
+    cy, cx = int(ys.float().mean()), int(xs.float().mean())
+    image[:, cy - 4:cy + 4, cx - 4:cx + 4] = torch.tensor([1.0, 0.0, 1.0])[:, None, None]
+    stained = det.working_image(image)
+    turned, turned_stain = det.compare(query, pose), det.compare(stained, pose)
+    det.rgb_orbit = 0.0
+    plain, plain_stain = det.compare(query, pose), det.compare(stained, pose)
+    assert torch.equal(turned.terms[:, 1:], plain.terms[:, 1:])  # the features as they were
+    assert (turned.terms[:, 0] <= plain.terms[:, 0]).all()
+    assert float(turned.terms[:, 0].sum()) < 0.9 * float(plain.terms[:, 0].sum())  # edges
+    s = turned.terms.shape[-1]  # the stain's core on the score grid keeps its error
+    core = (slice(None), 0, slice((cy - 2) * s // 40, (cy + 2) * s // 40),
+            slice((cx - 2) * s // 40, (cx + 2) * s // 40))
+    assert torch.allclose(turned_stain.terms[core], plain_stain.terms[core], rtol=0.05)
+    assert float(plain_stain.terms[core].min()) > float(plain.terms[:, 0].max())  # a real error
 
 
 def test_an_obvious_defect_scores_above_every_good_image(tiny_model, tiny_class):

@@ -83,3 +83,22 @@ def test_pose_errors_hand_computed():
 def test_invert_rigid():
     T = se3.se3_exp(torch.randn(5, 6, dtype=torch.float64))
     assert torch.allclose(se3.invert_rigid(T), torch.linalg.inv(T), atol=1e-10)
+
+
+def test_orbits_turn_the_camera_about_the_pivot():
+    torch.manual_seed(1)
+    w2c = se3.se3_exp(torch.randn(6, dtype=torch.float64))
+    pivot = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
+    turned = se3.orbits(w2c, pivot, 0.01)
+    assert turned.shape == (4, 4, 4)
+    p = torch.cat([pivot, torch.ones(1, dtype=torch.float64)])
+    for t in turned:  # the pivot stays where the camera sees it ...
+        assert torch.allclose(t @ p, w2c @ p, atol=1e-12)
+        rel = t[:3, :3] @ w2c[:3, :3].T  # ... and the camera turned by the angle
+        assert math.isclose(float(se3.so3_log(rel).norm()), 0.01, rel_tol=1e-9)
+    # the turns' axes in camera terms: the camera's own x and y axes, either way
+    cam_axes = [se3.so3_log(t[:3, :3] @ w2c[:3, :3].T) / 0.01 for t in turned]
+    assert torch.allclose(cam_axes[0], -cam_axes[1]) and torch.allclose(cam_axes[2], -cam_axes[3])
+    assert torch.allclose(cam_axes[0].abs(), torch.tensor([1.0, 0, 0], dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(cam_axes[2].abs(), torch.tensor([0, 1.0, 0], dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(se3.orbits(w2c, pivot, 0.0), w2c.expand(4, 4, 4))
