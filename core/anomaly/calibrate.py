@@ -403,7 +403,9 @@ MAX_LINE_SCORES = 1000  # good line photos kept for the image threshold (the new
 # grows towards the part's side, and the few held-out side views do not bound that tail
 # (on three sets of parts never tuned on: 7.0, 11.0 and 4.2 % false alarms with the
 # held-out views alone, 5.0, 2.0 and 11.7 % with 20 photos; on the third the photos, many
-# seen from above, lowered two thresholds; docs/RESULTS.md, 32nd and 33rd sessions)
+# seen from above, lowered two thresholds; with the turned renders of DetectConfig.rgb_orbit
+# 4.4 and 1.7 % alone, 0 and 6.7 % with 20 photos on a fresh set and the third;
+# docs/RESULTS.md, 32nd to 34th sessions)
 RECOMMENDED_LINE_PHOTOS = 20
 
 
@@ -415,8 +417,8 @@ def line_photo_advice(cal: dict) -> str | None:
     if not cal.get("image_threshold") or have >= RECOMMENDED_LINE_PHOTOS:
         return None
     return (f"{have} good photos from the line are among the normals of the image threshold; "
-            f"the held-out views alone under-count good parts seen from the side (4-11 % "
-            f"false alarms were measured on parts never tuned on): add at least "
+            f"the held-out views alone under-count good parts seen from the side (up to "
+            f"11 % false alarms were measured on parts never tuned on): add at least "
             f"{RECOMMENDED_LINE_PHOTOS - have} more (`splatpose calibrate MODEL --add-good DIR` "
             f"or POST /models/{{id}}/good-photos)")
 
