@@ -364,9 +364,9 @@ class Detector:
         pose, timings = self.estimate_pose(query)
         timings["score"] = 0.0
 
-        def compared(p: PoseResult) -> Comparison:
+        def compared(p: PoseResult) -> Comparison:  # the turned renders wait for the pose kept
             t = time.perf_counter()
-            out = self.compare(query, p, query_alpha, raw)
+            out = self.compare(query, p, query_alpha, raw, turned=False)
             timings["score"] = time.perf_counter() - t  # the comparison kept
             return out
 
@@ -427,11 +427,14 @@ class Detector:
                 pose = found
                 continue
             t2 = time.perf_counter()
-            cf = self.compare(query, found, query_alpha, raw)
+            cf = self.compare(query, found, query_alpha, raw, turned=False)
             if pose_agreement(cf.query, cf.rendered) >= agreement:
                 pose, c, timings["score"] = found, cf, time.perf_counter() - t2
             else:  # e.g. a lower loss on fewer agreeing pixels: a defect hidden, not a fit
                 pose = replace(pose, renders=found.renders)
+        t = time.perf_counter()
+        c = self._turned(c, pose)
+        timings["score"] += time.perf_counter() - t
         return pose, c, timings
 
     @torch.no_grad()
@@ -460,13 +463,14 @@ class Detector:
 
     @torch.no_grad()
     def compare(self, query: Tensor, pose: PoseResult, query_alpha: Tensor | None = None,
-                raw: Tensor | None = None) -> Comparison:
+                raw: Tensor | None = None, turned: bool = True) -> Comparison:
         """``query`` (working size, the part on white; its part pixels ``query_alpha
         [h, w]``, default: not white) against the render at ``pose``, after correcting the
         query's exposure onto the render's. ``raw`` (the photo before its background was
         taken away) is what the query shows inside the render's silhouette: a part's pixel
         that happens to look like the station is still the part there, and where material
-        is missing the station shows through and scores."""
+        is missing the station shows through and scores. ``turned=False``: the RGB term
+        without the turned renders (:meth:`_turned` adds them)."""
         out = render(self.cloud, self.pose_camera(pose).to(self.device), self.background)
         rendered, alpha = out.image.clamp(0, 1), out.alpha[0]
         if raw is not None:
@@ -481,22 +485,27 @@ class Detector:
         terms = error_terms(query, rendered, self.extractor, size=self.config.score_size,
                             feature_distance=self.feature_distance, rgb_shift=self.rgb_shift,
                             rgb_subpixel=self.rgb_subpixel)
-        if self.rgb_orbit > 0:
-            terms[:, :1] = torch.minimum(terms[:, :1], self._orbit_rgb(query, pose))
-        return Comparison(terms, rendered, alpha, query, exposure)
+        c = Comparison(terms, rendered, alpha, query, exposure)
+        return self._turned(c, pose) if turned else c
 
-    def _orbit_rgb(self, query: Tensor, pose: PoseResult) -> Tensor:
-        """The RGB term ``[1, 1, S, S]`` of ``query`` against the renders at the pose's camera
-        turned by ``rgb_orbit`` (:func:`core.geometry.se3.orbits`), the smallest of them,
-        matched within ``rgb_shift`` whole pixels of the score grid (in thirds, as the pose's
-        own term, they took 1 s on 2 CPU cores and found about as much)."""
+    @torch.no_grad()
+    def _turned(self, c: Comparison, pose: PoseResult) -> Comparison:
+        """``c`` with its RGB term the smallest of its own and those of its (corrected) query
+        against the renders at the pose's camera turned by ``rgb_orbit``
+        (:func:`core.geometry.se3.orbits`), matched within ``rgb_shift`` whole pixels of the
+        score grid (in thirds, as the pose's own term, they took 1 s on 2 CPU cores and found
+        about as much); ``c`` itself when ``rgb_orbit`` is 0."""
+        if not self.rgb_orbit > 0:
+            return c
         cam = self.pose_camera(pose).to(self.device)
         renders = torch.stack([
             render(self.cloud, cam.with_pose(w2c), self.background).image.clamp(0, 1)
             for w2c in orbits(cam.world_to_cam, self.centre, self.rgb_orbit)])
-        err = rgb_error(query[None].expand(len(renders), -1, -1, -1).to(self.device), renders,
+        err = rgb_error(c.query[None].expand(len(renders), -1, -1, -1).to(self.device), renders,
                         self.config.score_size, self.rgb_shift)  # whole steps: 1/10 the time
-        return err.amin(0, keepdim=True)
+        terms = c.terms.clone()
+        terms[:, :1] = torch.minimum(terms[:, :1], err.amin(0, keepdim=True))
+        return replace(c, terms=terms)
 
     def pose_camera(self, pose: PoseResult) -> Camera:
         """The camera of ``pose`` at the working size."""
