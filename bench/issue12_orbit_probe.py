@@ -1,7 +1,7 @@
 # ruff: noqa: E501  (a measurement script of a closing note)
 """A ranking probe for ``DetectConfig.rgb_orbit`` on a term dump made without it: the RGB
 term as the minimum over the render at the dump's pose and at that camera turned +-DELTA
-(radians) about its x and y axes through the world origin, the feature terms as they are,
+(radians) about its x and y axes through the world origin (``core.geometry.se3.orbits``), the feature terms as they are,
 the dump's calibration (weights, field) unchanged. On the test images and the dump's line
 photos (drawn again from their random stream): the image AUROC of the test images and the
 best recall with 0 / 1 / 2 of the good images above (``bench/issue12_best_recall.py``'s
@@ -22,7 +22,7 @@ import torch
 from core.anomaly import Detector
 from core.anomaly.score import rgb_error
 from core.evaluation.metrics import image_auroc
-from core.geometry.se3 import so3_exp
+from core.geometry.se3 import orbits
 from core.io.layouts import load_test_items
 from core.pose import PoseResult
 from core.splat.raster import render
@@ -66,15 +66,10 @@ for arg in sys.argv[2:]:
         for d in summary:
             terms = c.terms.clone()
             if d > 0:
-                w2c = e["world_to_cam"].double()
-                for axis in (w2c[0, :3], w2c[1, :3]):
-                    for sgn in (1, -1):
-                        R = torch.eye(4, dtype=torch.float64)
-                        R[:3, :3] = so3_exp(sgn * d * axis)
-                        wj = (w2c @ R.T).float()
-                        r = render(det.cloud, cam.with_pose(wj).to(det.device), det.background).image.clamp(0, 1)
-                        rj = rgb_error(c.query[None], r[None], size, int(os.environ.get("ORBIT_SHIFT", det.rgb_shift)), int(os.environ.get("ORBIT_SUB", det.rgb_subpixel)))
-                        terms[:, :1] = torch.minimum(terms[:, :1], rj.to(terms))
+                for wj in orbits(e["world_to_cam"], torch.zeros(3), d):  # about the world origin
+                    r = render(det.cloud, cam.with_pose(wj).to(det.device), det.background).image.clamp(0, 1)
+                    rj = rgb_error(c.query[None], r[None], size, int(os.environ.get("ORBIT_SHIFT", det.rgb_shift)), int(os.environ.get("ORBIT_SUB", det.rgb_subpixel)))
+                    terms[:, :1] = torch.minimum(terms[:, :1], rj.to(terms))
             amap = det.normal_error.normalise(det.combine(terms), cam.to(det.device))
             scores[d].append(float(amap.max()))
     for d in summary:
