@@ -11,10 +11,11 @@ import torch
 
 from core.anomaly import Detector
 from core.anomaly import detect as D
-from core.anomaly.agreement import FOREGROUND, pose_agreement
+from core.anomaly.agreement import pose_agreement
 from core.geometry.se3 import pose_errors
 from core.io.layouts import load_test_items
 from core.pose import refine
+from core.pose.silhouette import foreground
 
 det = Detector.load(sys.argv[1])
 seen = []
@@ -25,7 +26,7 @@ def compare(self, query, pose, query_alpha=None, raw=None):
     return c
 D.Detector.compare = compare
 def counts(c):
-    qfg = (1 - c.query).amax(0) > FOREGROUND
+    qfg = foreground(c.query)
     return int((qfg & (c.alpha < 0.5)).sum()), int((~qfg & (c.alpha >= 0.5)).sum())
 types = sys.argv[3].split(",")
 for it in load_test_items(sys.argv[2], det.working_size):

@@ -25,8 +25,9 @@ import torch
 from kornia.morphology import opening
 from torch import Tensor
 
+from ..pose.silhouette import foreground
+
 AGREE_TOLERANCE = 0.15  # |render - query| (max over RGB) below this: the pixel agrees
-FOREGROUND = 0.04  # a pixel differs from the white background by more than this
 MAX_DEFECT_SHARE = 0.5  # compact disagreement over more of the part than this: a lost pose
 UNCERTAIN_Z = 4.0  # levels at median - max(z robust sigmas, floor) of the normals' agreement
 UNCERTAIN_FLOOR = 0.1
@@ -39,6 +40,11 @@ RESTART_Z = 1.0
 # 1.55), an end-to-end flip 3.6-15 times more; 2.0 changed no pose on that bar
 # (docs/RESULTS.md, twenty-eighth and twenty-ninth sessions)
 RESTART_LOSS_RATIO = 1.6
+# agreements this close are one: the lower loss chooses among them. The seed-97 bar's
+# Missing/0 found its right pose (agreement 0.9965, loss 0.00724) beside an end-to-end flip
+# (0.9973, 0.00896); Missing/9's right pose agrees 0.014 more than the foreshortened one
+# (docs/RESULTS.md, thirty-sixth session)
+RESTART_AGREEMENT_TIE = 0.005
 
 
 def pose_agreement(query: Tensor, rendered: Tensor) -> float:
@@ -48,7 +54,7 @@ def pose_agreement(query: Tensor, rendered: Tensor) -> float:
     more than half of the part. Near 1 for a right pose, with or without a defect; far
     lower for a pose that lost the part (thin misaligned edges everywhere, or a part that
     disagrees as a whole)."""
-    fg = ((1 - query).amax(0) > FOREGROUND) | ((1 - rendered).amax(0) > FOREGROUND)
+    fg = foreground(query) | foreground(rendered)
     if not fg.any():
         return 1.0
     bad = (query - rendered).abs().amax(0) >= AGREE_TOLERANCE
@@ -90,12 +96,15 @@ def restart_level(agreements, second_look_below: float | None) -> float | None:
 
 
 def most_agreeing(losses: list[float], agreements: list[float],
-                  ratio: float = RESTART_LOSS_RATIO) -> int:
+                  ratio: float = RESTART_LOSS_RATIO, tie: float = RESTART_AGREEMENT_TIE) -> int:
     """Index of the pose with the highest agreement among those whose photometric loss is at
-    most ``ratio`` times the lowest (the first such on a tie), of poses given as parallel
-    lists of ``losses`` and ``agreements``."""
+    most ``ratio`` times the lowest, of poses given as parallel lists of ``losses`` and
+    ``agreements``; of those that agree within ``tie`` of the highest, the one of the lowest
+    loss (the first such on a tie)."""
     if not losses or len(losses) != len(agreements):
         raise ValueError("most_agreeing needs one agreement per loss, and at least one pose")
     low = min(losses)
     eligible = [k for k, loss in enumerate(losses) if loss <= ratio * low]
-    return max(eligible, key=lambda k: (agreements[k], -k))
+    best = max(agreements[k] for k in eligible)
+    return min((k for k in eligible if agreements[k] >= best - tie),
+               key=lambda k: (losses[k], k))

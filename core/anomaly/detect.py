@@ -34,6 +34,7 @@ from ..pose.long_axis import other_sides, turn_about_long_axis
 from ..pose.restarts import restart_at_working_size
 from ..splat.raster import render
 from .agreement import (
+    RESTART_AGREEMENT_TIE,
     RESTART_LOSS_RATIO,
     most_agreeing,
     pose_agreement,
@@ -104,6 +105,8 @@ class DetectConfig:
     restarts_when_doubtful: bool = True
     # "near the lowest": a restarted pose may cost up to this many times the lowest loss
     restart_loss_ratio: float = RESTART_LOSS_RATIO
+    # and agreements within this of the highest count as one, the lowest loss chooses
+    restart_agreement_tie: float = RESTART_AGREEMENT_TIE
     max_aspect_change: float = 0.05  # relative; the query must have the views' aspect
 
     def __post_init__(self) -> None:
@@ -118,6 +121,9 @@ class DetectConfig:
             raise ValueError(f"rgb_orbit must be in [0, 0.5) radians, got {self.rgb_orbit}")
         if not self.restart_loss_ratio >= 1:
             raise ValueError(f"restart_loss_ratio must be >= 1, got {self.restart_loss_ratio}")
+        if not 0 <= self.restart_agreement_tie < 1:
+            raise ValueError("restart_agreement_tie must be in [0, 1), got "
+                             f"{self.restart_agreement_tie}")
         if self.masked_finalists is not None and self.masked_finalists < 1:
             raise ValueError(f"masked_finalists must be >= 1 or None, got {self.masked_finalists}")
 
@@ -403,7 +409,8 @@ class Detector:
                                                        background).image.clamp(0, 1))
                               for r in pool]
             k = most_agreeing([r.loss for r in pool], agreements,
-                              self.config.restart_loss_ratio)
+                              self.config.restart_loss_ratio,
+                              tie=self.config.restart_agreement_tie)
             renders = sum(r.renders for r in pool) + len(pool)
             return replace(pool[k], renders=renders, hypothesis=p.hypothesis,
                            diagnostics=p.diagnostics)
@@ -428,7 +435,9 @@ class Detector:
                 continue
             t2 = time.perf_counter()
             cf = self.compare(query, found, query_alpha, raw, turned=False)
-            if pose_agreement(cf.query, cf.rendered) >= agreement:
+            # a restart chose among agreements within its tie by the loss (most_agreeing)
+            tie = self.config.restart_agreement_tie if stage == "restart" else 0.0
+            if pose_agreement(cf.query, cf.rendered) >= agreement - tie:
                 pose, c, timings["score"] = found, cf, time.perf_counter() - t2
             else:  # e.g. a lower loss on fewer agreeing pixels: a defect hidden, not a fit
                 pose = replace(pose, renders=found.renders)

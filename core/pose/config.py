@@ -87,6 +87,14 @@ class RefineConfig:
     # 0.0201 -> 0.0181 rad; lego's poses and renders do not change (docs/RESULTS.md,
     # nineteenth session)
     repeat_unconverged: int = 2
+    # a restart's starts (core.pose.restarts) also brought to the query's outline first
+    # (core.pose.silhouette.align_silhouette): at most this many steps each (0: not), the
+    # Cauchy scale of the outline distances (working-size pixels), and the weight of the
+    # motion from the start (px^2 per rad^2 or per squared scene unit), which holds what the
+    # outline does not tell (a square bar's turn about its long axis)
+    restart_outline_steps: int = 20
+    outline_scale_px: float = 3.0
+    outline_prior: float = 100.0
 
     def __post_init__(self) -> None:
         if self.method not in ("lm", "paper"):
@@ -104,6 +112,11 @@ class RefineConfig:
                              "level")
         if self.supersample < 1:
             raise ValueError(f"supersample must be at least 1, got {self.supersample}")
+        if (self.restart_outline_steps < 0 or not self.outline_scale_px > 0
+                or not self.outline_prior >= 0):
+            raise ValueError("restart_outline_steps and outline_prior must be at least 0 and "
+                             f"outline_scale_px positive, got {self.restart_outline_steps}, "
+                             f"{self.outline_prior} and {self.outline_scale_px}")
         if self.repeat_unconverged < 0:
             raise ValueError(f"repeat_unconverged must be at least 0, got {self.repeat_unconverged}")
         if (any(len(sc) != 2 or min(sc) < 0 or max(sc) < 1 for sc in self.turn_screens)

@@ -77,6 +77,35 @@ def level_camera(camera: Camera, side: int) -> Camera:
     return camera.scaled(max(1, round(camera.width * s)), max(1, round(camera.height * s)))
 
 
+def surface_motion(camera: Camera, z: Tensor, base: Tensor) -> tuple[Tensor, Tensor]:
+    """How each pixel's surface point moves in the image: ``(du, dv)``, each ``[6, H, W]``
+    (pixels per unit of ``delta``), under ``viewmat = base @ exp(delta) @ T`` at
+    ``delta = 0``, for the camera-space depths ``z [H, W]`` of the render at ``base @ T``
+    (``camera``'s intrinsics at that size; OpenCV axes). The point ``X`` back-projected at
+    ``z`` moves by ``d X_world = omega x X + v``, and its image point by
+    ``d u = (d u / d X_cam) R_base d X_world``."""
+    h, w = z.shape
+    u = (torch.arange(w, device=z.device, dtype=z.dtype) + 0.5 - camera.cx) / camera.fx
+    v = (torch.arange(h, device=z.device, dtype=z.dtype) + 0.5 - camera.cy) / camera.fy
+    xc = torch.stack([u[None, :].expand(h, w) * z, v[:, None].expand(h, w) * z, z])
+    rot = base[:3, :3].to(z.dtype)
+    xw = torch.einsum("ji,jhw->ihw", rot, xc - base[:3, 3, None, None].to(z.dtype))
+    # d X_world / d delta: omega part -[X]x, v part identity -> d X_cam = R (.)
+    zero, one = torch.zeros_like(z), torch.ones_like(z)
+    x0, x1, x2 = xw
+    dxw = torch.stack([  # [3 (xyz), 6 (omega, v), H, W]
+        torch.stack([zero, x2, -x1, one, zero, zero]),
+        torch.stack([-x2, zero, x0, zero, one, zero]),
+        torch.stack([x1, -x0, zero, zero, zero, one]),
+    ])
+    dxc = torch.einsum("ij,jkhw->ikhw", rot, dxw)
+    inv_z = 1.0 / z
+    xn, yn = xc[0] * inv_z, xc[1] * inv_z
+    du = camera.fx * inv_z * (dxc[0] - xn * dxc[2])
+    dv = camera.fy * inv_z * (dxc[1] - yn * dxc[2])
+    return du, dv
+
+
 class Level:
     """One resolution level: the camera at that size, the blurred query and the per-pixel
     weights of the residual (1, or 0 where :meth:`mask_outliers` found a defect-like
@@ -148,37 +177,16 @@ class Level:
         :meth:`evaluate`), without another render.
 
         The perturbation is ``viewmat = base @ exp(delta) @ T`` (``base`` the starting
-        world-to-camera). Each pixel's surface point ``X`` (back-projected with the render's
-        expected depth) moves by ``d X_world = omega x X + v``; its image point moves by
-        ``d u = (d u / d X_cam) R_base d X_world``, and the blurred render changes by
-        ``-grad(I) . d u`` (brightness constancy). Pixels with no surface nearby (blurred
-        alpha below 1 %) get zero rows.
+        world-to-camera). Each pixel's surface point (back-projected with the render's
+        expected depth) moves by ``d u`` (:func:`surface_motion`), and the blurred render
+        changes by ``-grad(I) . d u`` (brightness constancy). Pixels with no surface nearby
+        (blurred alpha below 1 %) get zero rows.
         """
         img = self._blur(out.image)
         ad = self._blur(torch.cat([out.alpha, out.depth]))
         alpha, z = ad[0], ad[1] / ad[0].clamp_min(1e-6)
         valid = alpha > 0.01
-        z = torch.where(valid, z, torch.ones_like(z))
-        cam = self.camera
-        h, w = z.shape
-        u = (torch.arange(w, device=z.device, dtype=z.dtype) + 0.5 - cam.cx) / cam.fx
-        v = (torch.arange(h, device=z.device, dtype=z.dtype) + 0.5 - cam.cy) / cam.fy
-        xc = torch.stack([u[None, :].expand(h, w) * z, v[:, None].expand(h, w) * z, z])
-        rot = base[:3, :3].to(z.dtype)
-        xw = torch.einsum("ji,jhw->ihw", rot, xc - base[:3, 3, None, None].to(z.dtype))
-        # d X_world / d delta: omega part -[X]x, v part identity -> d X_cam = R (.)
-        zero, one = torch.zeros_like(z), torch.ones_like(z)
-        x0, x1, x2 = xw
-        dxw = torch.stack([  # [3 (xyz), 6 (omega, v), H, W]
-            torch.stack([zero, x2, -x1, one, zero, zero]),
-            torch.stack([-x2, zero, x0, zero, one, zero]),
-            torch.stack([x1, -x0, zero, zero, zero, one]),
-        ])
-        dxc = torch.einsum("ij,jkhw->ikhw", rot, dxw)
-        inv_z = 1.0 / z
-        xn, yn = xc[0] * inv_z, xc[1] * inv_z
-        du = cam.fx * inv_z * (dxc[0] - xn * dxc[2])  # [6, H, W]
-        dv = cam.fy * inv_z * (dxc[1] - yn * dxc[2])
+        du, dv = surface_motion(self.camera, torch.where(valid, z, torch.ones_like(z)), base)
         grad = spatial_gradient(img[None], mode="diff")[0]  # [3, 2, H, W]: d/du, d/dv
         jac = -(grad[:, 0, None] * du[None] + grad[:, 1, None] * dv[None])  # [3, 6, H, W]
         jac = (jac * valid).permute(0, 2, 3, 1).reshape(-1, 6)

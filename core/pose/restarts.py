@@ -9,12 +9,20 @@ Refined at the working size alone, the coarse starts also undo an end-to-end fli
 first search settled on (docs/RESULTS.md, twenty-eighth session).
 
 :func:`restart_at_working_size` refines each coarse start through the working-size levels,
-the defect blobs masked from the first step. Which result to keep is the detector's choice
+the defect blobs masked from the first step. A start 0.15-0.3 rad off (the nearest training
+view of a thin part) may lie outside that photometric basin: each is refined a second
+time, first brought to the query's outline (:func:`core.pose.silhouette.align_silhouette`,
+``RefineConfig.restart_outline_steps``). Neither start alone does: on a bar missing its end
+the outline pulls some starts to the foreshortened pose, and on the seed-97 bar the
+aligned starts alone won one query and lost another (docs/RESULTS.md, thirty-sixth
+session). Which result to keep is the detector's choice
 (:func:`core.anomaly.agreement.most_agreeing`): the photometric loss alone prefers the pose
 that hides a missing piece.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 from torch import Tensor
 
@@ -24,6 +32,7 @@ from .config import RefineConfig
 from .lm import refine_lm
 from .long_axis import working_size_run
 from .results import PoseResult
+from .silhouette import align_silhouette
 
 
 def restart_at_working_size(cloud: GaussianCloud, camera: Camera, pose: PoseResult,
@@ -32,7 +41,9 @@ def restart_at_working_size(cloud: GaussianCloud, camera: Camera, pose: PoseResu
     """Each of ``pose``'s coarse starts (``pose.diagnostics.candidates_world_to_cam``, with
     ``camera``'s intrinsics) refined on ``query [3, H, W]`` through the working-size levels
     only, defect blobs masked and the Cauchy residual from the first step
-    (:func:`core.pose.long_axis.working_size_run`). Each result counts its own renders.
+    (:func:`core.pose.long_axis.working_size_run`), and where
+    ``config.restart_outline_steps``, each also aligned to the query's outline first (two
+    results per start, the aligned one second). Each result counts its own renders.
     Empty where there are no such levels (a query no larger than the coarse levels, the
     paper's Adam) or no starts."""
     masked = working_size_run(config, max(camera.width, camera.height))
@@ -40,5 +51,15 @@ def restart_at_working_size(cloud: GaussianCloud, camera: Camera, pose: PoseResu
     if masked is None or not starts:
         return []
     query = query.to(cloud.device)
-    return [refine_lm(cloud, [camera.with_pose(w2c.to(camera.world_to_cam))], query, masked,
-                      background) for w2c in starts]
+    found = []
+    for w2c in starts:
+        start = camera.with_pose(w2c.to(camera.world_to_cam))
+        found.append(refine_lm(cloud, [start], query, masked, background))
+        if config.restart_outline_steps:  # and the same start on the query's outline
+            aligned, renders = align_silhouette(cloud, start, query, background,
+                                                config.restart_outline_steps,
+                                                config.outline_scale_px,
+                                                prior=config.outline_prior)
+            pose = refine_lm(cloud, [camera.with_pose(aligned)], query, masked, background)
+            found.append(replace(pose, renders=pose.renders + renders))
+    return found

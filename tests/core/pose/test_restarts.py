@@ -1,3 +1,4 @@
+from dataclasses import replace
 
 import torch
 
@@ -20,6 +21,7 @@ def test_a_start_refined_at_the_working_size_alone_keeps_a_bar_missing_its_end()
     loss ratio keeps it (core.pose.restarts; with the last fifth missing the right pose
     costs twice the wrong one's loss and is not chosen)."""
     cloud, truth, query, config = bar_missing_its_end(0.85)
+    config = replace(config, restart_outline_steps=0)  # the start itself only
     pulled = refine(cloud, [truth], query, config)
     assert pose_errors(pulled.cam_to_world, truth.cam_to_world)[0] > 0.15
     pulled.diagnostics.candidates_world_to_cam = [truth.world_to_cam]
@@ -47,7 +49,12 @@ def test_a_start_refined_at_the_working_size_alone_keeps_a_bar_missing_its_end()
 def test_the_most_agreeing_pose_is_chosen_among_those_near_the_lowest_loss():
     # the flip (index 2) agrees most but costs 6x: left out; index 1 within 1.6x wins
     assert most_agreeing([0.0034, 0.0046, 0.02], [0.98, 0.994, 0.996]) == 1
-    assert most_agreeing([0.0034, 0.0046, 0.02], [0.98, 0.994, 0.996], ratio=10) == 2
+    assert most_agreeing([0.0034, 0.0046, 0.02], [0.98, 0.994, 0.996], ratio=10) == 1
+    assert most_agreeing([0.0034, 0.0046, 0.02], [0.98, 0.994, 0.996], ratio=10, tie=0) == 2
+    # agreements within the tie are one: the lower loss wins (a right pose beside a flip
+    # that agrees 0.0008 more, the seed-97 bar's Missing/0)
+    assert most_agreeing([0.00896, 0.00724], [0.9973, 0.9965]) == 1
+    assert most_agreeing([0.00896, 0.00724], [0.9973, 0.9965], tie=0) == 0
     assert most_agreeing([0.0034, 0.0060], [0.98, 0.994]) == 0  # 1.76x: too costly
     assert most_agreeing([0.002, 0.002], [0.99, 0.99]) == 0  # a tie keeps the first
     for losses, agreements in (([], []), ([0.1], [0.9, 0.8])):
@@ -93,15 +100,15 @@ def test_the_restart_choice_uses_the_configured_loss_ratio(tiny_model, monkeypat
                         lambda cloud, camera, pose, *rest: [pose])
     real = detect_module.most_agreeing
     monkeypatch.setattr(detect_module, "most_agreeing",
-                        lambda losses, agreements, ratio: seen.append(ratio)
-                        or real(losses, agreements, ratio))
+                        lambda losses, agreements, ratio, tie: seen.append((ratio, tie))
+                        or real(losses, agreements, ratio, tie))
     view = Detector.load(tiny_model).model.holdout_views[1]
     det = Detector.load(tiny_model, config=DetectConfig(
         turn_when_uncertain=False, sides_when_doubtful=False, masks_when_uncertain=False,
-        restart_loss_ratio=2.5))
+        restart_loss_ratio=2.5, restart_agreement_tie=0.01))
     det.uncertain_below, det.second_look_below, det.restart_below = 0.0, 0.0, 1.01
     det.locate(det.working_image(view.image))
-    assert seen == [2.5]
+    assert seen == [(2.5, 0.01)]
     try:
         DetectConfig(restart_loss_ratio=0.9)
     except ValueError as e:
