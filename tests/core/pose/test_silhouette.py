@@ -1,8 +1,7 @@
 import torch
 
 from core.geometry.se3 import pose_errors
-from core.pose.lm import refine_lm
-from core.pose.long_axis import turned, working_size_run
+from core.pose.long_axis import turned
 from core.pose.restarts import restart_at_working_size
 from core.pose.results import PoseDiagnostics, PoseResult
 from core.pose.silhouette import align_silhouette, outline
@@ -22,22 +21,16 @@ def test_the_outline_brings_a_start_back_into_the_basin_of_the_working_size():
     bg = torch.ones(3)
     start = truth.with_pose(turned(truth.world_to_cam, torch.zeros(3), torch.tensor([0, 1.0, 0]),
                                    -0.3).to(truth.world_to_cam))
-    masked = working_size_run(config, 64)
-    plain = refine_lm(cloud, [start], query, masked, bg)
-    assert pose_errors(plain.cam_to_world, truth.cam_to_world)[0] > 0.2
-
     aligned, renders = align_silhouette(cloud, start, query, bg, prior=config.outline_prior)
     assert renders > 1
-    assert rotation_error(aligned, truth) < 0.2
-    refined = refine_lm(cloud, [truth.with_pose(aligned)], query, masked, bg)
-    assert pose_errors(refined.cam_to_world, truth.cam_to_world)[0] < 0.02
+    assert rotation_error(aligned, truth) < 0.2 < rotation_error(start.world_to_cam, truth)
 
     pose = PoseResult(start.world_to_cam, 1.0, 0, True,
                       diagnostics=PoseDiagnostics(candidates_world_to_cam=[start.world_to_cam]))
     both = restart_at_working_size(cloud, start, pose, query, config, bg)
     assert len(both) == 2 and both[1].renders > both[0].renders
     errors = [pose_errors(p.cam_to_world, truth.cam_to_world)[0] for p in both]
-    assert errors[0] > 0.2 and errors[1] < 0.02
+    assert errors[0] > 0.2 and errors[1] < 0.02  # the start itself, then aligned first
 
 
 def test_nothing_to_align_leaves_the_start():
