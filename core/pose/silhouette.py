@@ -4,7 +4,7 @@ A thin part has a narrow photometric basin at the working size: turned 0.2 rad o
 few pixels wide no longer overlaps itself, and the residual has no slope towards the truth.
 Its outline still does: every outline pixel of the render has a nearest outline pixel of the
 query, however far. :func:`align_silhouette` moves a start so that the two outlines meet
-(Gauss-Newton on 2D point distances, both ways, each outline pixel moved by its rendered
+(Levenberg-Marquardt on 2D point distances, both ways, each outline pixel moved by its rendered
 surface point's flow, :func:`core.pose.lm.surface_motion`; a Cauchy weight of scale
 ``scale_px`` so that the outline of a missing piece, far from anything in the query, pulls
 little). The outline alone does not pin the pose (a bar's foreshortening against its
@@ -89,13 +89,11 @@ def align_silhouette(cloud: GaussianCloud, camera: Camera, query: Tensor, backgr
     was where the query or the render shows no outline."""
     start = camera.world_to_cam
     outlines = _Outlines(query, scale_px)
-    renders = 1
     if len(outlines.qy) < MIN_OUTLINE_PX:
         return start, 0
     base = start.double()
-    cam = camera.with_pose(base.to(start.dtype))
     T = torch.eye(4, dtype=torch.float64, device=start.device)
-    current = outlines.terms(cloud, cam, (base @ T).to(start.dtype), background)
+    current, renders = outlines.terms(cloud, camera, start, background), 1
     if current is None:
         return start, renders
     lam = damping
@@ -120,7 +118,7 @@ def align_silhouette(cloud: GaussianCloud, camera: Camera, query: Tensor, backgr
             delta = -torch.linalg.solve(A, Jtr)
             T_new = se3_exp(delta).to(T) @ T
             renders += 1
-            new = outlines.terms(cloud, cam, (base @ T_new).to(start.dtype), background)
+            new = outlines.terms(cloud, camera, (base @ T_new).to(start.dtype), background)
             if new is not None and new[-1] < cost:
                 T, current, improved = T_new, new, True
                 moved = moved + delta
