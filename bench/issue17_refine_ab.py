@@ -1,8 +1,9 @@
 # ruff: noqa: E501  (a measurement script of a closing note)
 """The default pose search against one with some DetectConfig or RefineConfig fields changed, interleaved query by
 query in one process (the machine's noise hits both alike), each pose located as detection
-locates it (``Detector.locate_photo``). Per query: both rotation errors, seconds and the
-looks again that ran (GAINED / LOST where one succeeds and the other not); then per variant
+locates it (``Detector.locate_photo``). Per query, for each: the rotation error, the
+translation error, seconds and the looks again that ran (GAINED / LOST where one succeeds
+and the other not); then per variant
 the success rate (SUCCESS_ROTATION_RAD and SUCCESS_TRANSLATION), mean and median rotation
 error, mean translation error and the median and 90th percentile of the seconds per query
 (the pose search, scoring left out, as ``eval-pose`` times it).
@@ -67,7 +68,7 @@ for it in items:
     a, b = row["default"], row["changed"]
     ok = [x[0] < SUCCESS_ROTATION_RAD and x[1] < SUCCESS_TRANSLATION for x in (a, b)]
     flag = "" if ok[0] == ok[1] else ("  GAINED" if ok[1] else "  LOST")
-    print(f"{it.name:24s} default {a[0]:.4f} rad {a[2]:.2f} s {a[3]} | changed {b[0]:.4f} rad {b[2]:.2f} s {b[3]}{flag}", flush=True)
+    print(f"{it.name:24s} default {a[0]:.4f} rad {a[1]:.4f} {a[2]:.2f} s {a[3]} | changed {b[0]:.4f} rad {b[1]:.4f} {b[2]:.2f} s {b[3]}{flag}", flush=True)
 print("changes:", changes)
 for k, r in res.items():
     ok = [x[0] < SUCCESS_ROTATION_RAD and x[1] < SUCCESS_TRANSLATION for x in r]
