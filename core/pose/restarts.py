@@ -60,6 +60,6 @@ def restart_at_working_size(cloud: GaussianCloud, camera: Camera, pose: PoseResu
                                                 config.restart_outline_steps,
                                                 config.outline_scale_px,
                                                 prior=config.outline_prior)
-            pose = refine_lm(cloud, [camera.with_pose(aligned)], query, masked, background)
-            found.append(replace(pose, renders=pose.renders + renders))
+            refined = refine_lm(cloud, [camera.with_pose(aligned)], query, masked, background)
+            found.append(replace(refined, renders=refined.renders + renders))
     return found
